@@ -1,0 +1,5 @@
+import sys
+
+from comanip.cli import main
+
+sys.exit(main())

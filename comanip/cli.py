@@ -1,0 +1,62 @@
+"""The `comanip` command.
+
+Each subcommand lives in the room that owns it, as a module exposing
+``configure(parser)`` and ``run(args) -> int``. Modules are imported only when
+their subcommand runs, so `comanip tasksets count` does not pay for importing
+rerun or ZeroMQ (the same lazy table python-can uses for its back ends).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+# name -> (module, one-line help). Keep sorted by the order a lab meets them.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "tasksets": ("task_sets.cli", "enumerate, count, rank, sample and plan the valid task sets"),
+}
+
+
+def _disable_analytics() -> None:
+    """Third-party usage analytics are off unless the user turns them on."""
+    os.environ.setdefault("RERUN_ANALYTICS", "0")
+    os.environ.setdefault("TELEMETRY_ENABLED", "false")
+
+
+def _top_help() -> str:
+    width = max(len(n) for n in COMMANDS)
+    lines = ["usage: comanip COMMAND [options]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Run `comanip COMMAND --help` for the options of one command."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    _disable_analytics()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_top_help())
+        return 0
+    if argv[0] == "--version":
+        from comanip import __version__
+
+        print(__version__)
+        return 0
+    name = argv[0]
+    if name not in COMMANDS:
+        print(f"comanip: unknown command {name!r}\n\n{_top_help()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f"comanip {name}", description=COMMANDS[name][1])
+    module.configure(parser)
+    args = parser.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
