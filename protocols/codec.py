@@ -1,0 +1,162 @@
+"""Encode and check every message that crosses a process boundary.
+
+Bytes in, messages out, no sockets (the h11 shape): links call `Encoder.encode`
+before sending and `Inbox.accept` on what they receive. A bad frame from a peer is
+never a crash and never silently accepted: `Inbox` logs one line saying what was
+wrong and from whom, counts it by reason, and returns None.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import fastjsonschema
+
+from protocols.schema import envelope_validator, message_types, payload_validator
+
+PROTOCOL_VERSION = 1
+SUPPORTED_VERSIONS = (1,)
+MAX_MESSAGE_BYTES = 64 * 1024
+"""Largest accepted frame; also set as ZMQ_MAXMSGSIZE so the transport drops bigger ones first."""
+
+log = logging.getLogger("comanip.protocols")
+
+
+class ProtocolError(Exception):
+    """A message that breaks the protocol. `reason` is a short stable code for counting."""
+
+    reason = "protocol_error"
+
+
+class MalformedMessage(ProtocolError):
+    reason = "malformed"
+
+
+class OversizedMessage(ProtocolError):
+    reason = "oversized"
+
+
+class UnknownType(ProtocolError):
+    reason = "unknown_type"
+
+
+class VersionMismatch(ProtocolError):
+    reason = "wrong_version"
+
+
+class InvalidPayload(ProtocolError):
+    reason = "invalid_payload"
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """One decoded, validated message."""
+
+    type: str
+    version: int
+    seq: int
+    stamp_ns: int
+    payload: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": self.type, "version": self.version, "seq": self.seq,
+                "stamp_ns": self.stamp_ns, "payload": self.payload}
+
+
+def check_payload(type_name: str, payload: Any) -> None:
+    """Raise UnknownType / InvalidPayload unless `payload` is valid for `type_name`."""
+    if type_name not in message_types():
+        raise UnknownType(f"unknown message type {type_name!r}")
+    try:
+        payload_validator(type_name)(payload)
+    except fastjsonschema.JsonSchemaValueException as exc:
+        raise InvalidPayload(f"{type_name}: {exc.message}") from None
+
+
+def decode(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES,
+           versions: tuple[int, ...] = SUPPORTED_VERSIONS) -> Message:
+    """Parse and validate one frame; raise a ProtocolError subclass saying what is wrong."""
+    if len(data) > max_bytes:
+        raise OversizedMessage(f"{len(data)} bytes > limit {max_bytes}")
+    try:
+        obj = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MalformedMessage(f"not JSON: {exc}") from None
+    try:
+        envelope_validator()(obj)
+    except fastjsonschema.JsonSchemaValueException as exc:
+        raise MalformedMessage(f"bad envelope: {exc.message}") from None
+    if obj["version"] not in versions:
+        raise VersionMismatch(f"version {obj['version']} not in supported {list(versions)}")
+    check_payload(obj["type"], obj["payload"])
+    return Message(obj["type"], obj["version"], obj["seq"], obj["stamp_ns"], obj["payload"])
+
+
+class Encoder:
+    """Stamps and serialises one sender's messages: one sequence counter per sender."""
+
+    def __init__(self, clock_ns: Callable[[], int] = time.monotonic_ns, *,
+                 version: int = PROTOCOL_VERSION, validate: bool = True) -> None:
+        self._clock_ns = clock_ns
+        self._seq = 0
+        self.version = version
+        self.validate = validate
+
+    def message(self, type_name: str, payload: dict[str, Any]) -> Message:
+        """Build (and by default validate) the next message; a bad payload here is a local bug."""
+        if self.validate:
+            check_payload(type_name, payload)
+        msg = Message(type_name, self.version, self._seq, self._clock_ns(), payload)
+        self._seq += 1
+        return msg
+
+    def encode(self, type_name: str, payload: dict[str, Any]) -> bytes:
+        return encode_message(self.message(type_name, payload))
+
+
+def encode_message(msg: Message) -> bytes:
+    return json.dumps(msg.to_dict(), separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+class Inbox:
+    """Receive side of one link: decode, reject with one logged line, count by reason."""
+
+    def __init__(self, link: str, *, max_bytes: int = MAX_MESSAGE_BYTES,
+                 versions: tuple[int, ...] = SUPPORTED_VERSIONS,
+                 expected: frozenset[str] | None = None,
+                 logger: logging.Logger = log) -> None:
+        self.link = link
+        self.max_bytes = max_bytes
+        self.versions = versions
+        self.expected = expected
+        self.rejected: Counter[str] = Counter()
+        self.accepted = 0
+        self._log = logger
+
+    def accept(self, data: bytes, peer: str = "?") -> Message | None:
+        try:
+            msg = decode(data, max_bytes=self.max_bytes, versions=self.versions)
+            if self.expected is not None and msg.type not in self.expected:
+                raise UnknownType(f"type {msg.type!r} is not expected on link {self.link}")
+        except ProtocolError as exc:
+            self.rejected[exc.reason] += 1
+            self._log.warning("%s: rejected message from %s (%s): %s", self.link, peer, exc.reason, exc)
+            return None
+        self.accepted += 1
+        return msg
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+
+def negotiate_version(min_version: int, max_version: int,
+                      supported: tuple[int, ...] = SUPPORTED_VERSIONS) -> int | None:
+    """The highest version both sides speak, or None."""
+    common = [v for v in supported if min_version <= v <= max_version]
+    return max(common) if common else None
