@@ -1,0 +1,938 @@
+"""ODrive v3 "CAN Simple" codec (firmware 0.5.1 … 0.5.6): bytes in, messages out, no I/O.
+
+Source of every layout: ../shared/reference/hardware-protocols.md §1 (ODrive
+``docs/can-protocol.rst``, ``Firmware/communication/can/can_simple.cpp`` at the
+fw-v0.5.x tags). Rules this module keeps:
+
+* Standard 11-bit identifiers only: ``arbitration_id = node_id << 5 | cmd_id``,
+  node 0..0x3F, command 0..0x1F. An ODrive axis configured for standard IDs
+  ignores extended frames, so nothing here ever builds one.
+* Every multi-byte value is little endian; floats are IEEE-754 single.
+* Commands that carry a payload are padded to 8 bytes, like ODrive's own
+  examples and its published DBC (every message there is 8 bytes long), so the
+  traffic decodes with the official tools. The firmware reads only the bytes of
+  the signals it needs, and all of them are always present.
+* Nothing non-finite or out of range is ever encoded: an encoder raises
+  ``ValueError`` instead, because a NaN velocity reaching a motor is worse than
+  an exception in the caller.
+
+Two directions share identifiers (0x009 is both the cyclic encoder estimate an
+axis sends and the getter a host requests), so decoding is split:
+``decode_command`` reads host → axis frames (what a simulated node needs) and
+``decode_reply`` reads axis → host frames (what the driver needs).
+
+Firmware differences (reference §1.3) are selected by a ``Firmware`` value:
+
+=====================  ===========================  =============================
+item                   0.5.1 / 0.5.2                later
+=====================  ===========================  =============================
+heartbeat bytes 4–7    u32 axis state               u8 state + flag bytes 5, 6, 7
+0x003 motor error      u32 (0.5.1)                  u64 (0.5.2+)
+0x00F                  Set_Vel_Limit (0.5.1)        Set_Limits (vel, current)
+0x017                  Get_Vbus_Voltage (1 float)   Get_Bus_Voltage_Current (0.5.6)
+getter without RTR     no                           DLC 0 accepted from 0.5.5
+=====================  ===========================  =============================
+
+In 0.5.3–0.5.5 the heartbeat's motor and encoder flag bytes are reserved (sent
+as 0) and only the trajectory-done bit of byte 7 is meaningful; decoding reports
+the flags it cannot know as ``None`` rather than as a reassuring ``False``.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, fields
+from enum import IntEnum, IntFlag
+from typing import ClassVar, NamedTuple, Union
+
+NODE_ID_MAX = 0x3F
+CMD_ID_BITS = 5
+CMD_ID_MASK = 0x1F
+STANDARD_ID_MAX = 0x7FF
+#: Filter mask that selects every command of one node (the firmware's own mask).
+NODE_MASK = 0x7E0
+#: Data length of every reply and of padded commands.
+FRAME_LEN = 8
+
+
+class CmdId(IntEnum):
+    """Command identifiers (lower 5 bits of the arbitration ID), firmware 0.5.6 names.
+
+    0x000 and 0x700 are reserved for CANopen coexistence and not used by CAN
+    Simple; 0x700 is an arbitration ID (node 0x38, command 0), not a command.
+    """
+
+    CANOPEN_NMT = 0x000
+    HEARTBEAT = 0x001
+    ESTOP = 0x002
+    GET_MOTOR_ERROR = 0x003
+    GET_ENCODER_ERROR = 0x004
+    GET_SENSORLESS_ERROR = 0x005
+    SET_AXIS_NODE_ID = 0x006
+    SET_AXIS_STATE = 0x007
+    SET_AXIS_STARTUP_CONFIG = 0x008
+    GET_ENCODER_ESTIMATES = 0x009
+    GET_ENCODER_COUNT = 0x00A
+    SET_CONTROLLER_MODE = 0x00B
+    SET_INPUT_POS = 0x00C
+    SET_INPUT_VEL = 0x00D
+    SET_INPUT_TORQUE = 0x00E
+    SET_LIMITS = 0x00F  # Set_Vel_Limit (one float) in 0.5.1
+    START_ANTICOGGING = 0x010
+    SET_TRAJ_VEL_LIMIT = 0x011
+    SET_TRAJ_ACCEL_LIMITS = 0x012
+    SET_TRAJ_INERTIA = 0x013
+    GET_IQ = 0x014
+    GET_SENSORLESS_ESTIMATES = 0x015
+    REBOOT = 0x016
+    GET_BUS_VOLTAGE_CURRENT = 0x017  # Get_Vbus_Voltage (one float) before 0.5.6
+    CLEAR_ERRORS = 0x018
+    SET_LINEAR_COUNT = 0x019
+    SET_POS_GAIN = 0x01A
+    SET_VEL_GAINS = 0x01B
+    GET_ADC_VOLTAGE = 0x01C
+    GET_CONTROLLER_ERROR = 0x01D
+
+
+class AxisState(IntEnum):
+    UNDEFINED = 0
+    IDLE = 1
+    STARTUP_SEQUENCE = 2
+    FULL_CALIBRATION_SEQUENCE = 3
+    MOTOR_CALIBRATION = 4
+    ENCODER_INDEX_SEARCH = 6
+    ENCODER_OFFSET_CALIBRATION = 7
+    CLOSED_LOOP_CONTROL = 8
+    LOCKIN_SPIN = 9
+    ENCODER_DIR_FIND = 10
+    HOMING = 11
+    ENCODER_HALL_POLARITY_CALIBRATION = 12
+    ENCODER_HALL_PHASE_CALIBRATION = 13
+
+
+class ControlMode(IntEnum):
+    VOLTAGE_CONTROL = 0
+    TORQUE_CONTROL = 1
+    VELOCITY_CONTROL = 2
+    POSITION_CONTROL = 3
+
+
+class InputMode(IntEnum):
+    INACTIVE = 0
+    PASSTHROUGH = 1
+    VEL_RAMP = 2
+    POS_FILTER = 3
+    MIX_CHANNELS = 4
+    TRAP_TRAJ = 5
+    TORQUE_RAMP = 6
+    MIRROR = 7
+    TUNING = 8
+
+
+class AxisError(IntFlag):
+    NONE = 0
+    INVALID_STATE = 0x1
+    MOTOR_FAILED = 0x40
+    SENSORLESS_ESTIMATOR_FAILED = 0x80
+    ENCODER_FAILED = 0x100
+    CONTROLLER_FAILED = 0x200
+    WATCHDOG_TIMER_EXPIRED = 0x800
+    MIN_ENDSTOP_PRESSED = 0x1000
+    MAX_ENDSTOP_PRESSED = 0x2000
+    ESTOP_REQUESTED = 0x4000
+    HOMING_WITHOUT_ENDSTOP = 0x20000
+    OVER_TEMP = 0x40000
+    UNKNOWN_POSITION = 0x80000
+
+
+class MotorError(IntFlag):
+    NONE = 0
+    PHASE_RESISTANCE_OUT_OF_RANGE = 0x1
+    PHASE_INDUCTANCE_OUT_OF_RANGE = 0x2
+    DRV_FAULT = 0x8
+    CONTROL_DEADLINE_MISSED = 0x10
+    MODULATION_MAGNITUDE = 0x80
+    CURRENT_SENSE_SATURATION = 0x400
+    CURRENT_LIMIT_VIOLATION = 0x1000
+    MODULATION_IS_NAN = 0x10000
+    MOTOR_THERMISTOR_OVER_TEMP = 0x20000
+    FET_THERMISTOR_OVER_TEMP = 0x40000
+    TIMER_UPDATE_MISSED = 0x80000
+    CURRENT_MEASUREMENT_UNAVAILABLE = 0x100000
+    CONTROLLER_FAILED = 0x200000
+    I_BUS_OUT_OF_RANGE = 0x400000
+    BRAKE_RESISTOR_DISARMED = 0x800000
+    SYSTEM_LEVEL = 0x1000000
+    BAD_TIMING = 0x2000000
+    UNKNOWN_PHASE_ESTIMATE = 0x4000000
+    UNKNOWN_PHASE_VEL = 0x8000000
+    UNKNOWN_TORQUE = 0x10000000
+    UNKNOWN_CURRENT_COMMAND = 0x20000000
+    UNKNOWN_CURRENT_MEASUREMENT = 0x40000000
+    UNKNOWN_VBUS_VOLTAGE = 0x80000000
+    UNKNOWN_VOLTAGE_COMMAND = 0x100000000
+    UNKNOWN_GAINS = 0x200000000
+    CONTROLLER_INITIALIZING = 0x400000000
+    UNBALANCED_PHASES = 0x800000000
+
+
+class EncoderError(IntFlag):
+    NONE = 0
+    UNSTABLE_GAIN = 0x1
+    CPR_POLEPAIRS_MISMATCH = 0x2
+    NO_RESPONSE = 0x4
+    UNSUPPORTED_ENCODER_MODE = 0x8
+    ILLEGAL_HALL_STATE = 0x10
+    INDEX_NOT_FOUND_YET = 0x20
+    ABS_SPI_TIMEOUT = 0x40
+    ABS_SPI_COM_FAIL = 0x80
+    ABS_SPI_NOT_READY = 0x100
+    HALL_NOT_CALIBRATED_YET = 0x200
+
+
+class ControllerError(IntFlag):
+    NONE = 0
+    OVERSPEED = 0x1
+    INVALID_INPUT_MODE = 0x2
+    UNSTABLE_GAIN = 0x4
+    INVALID_MIRROR_AXIS = 0x8
+    INVALID_LOAD_ENCODER = 0x10
+    INVALID_ESTIMATE = 0x20
+    INVALID_CIRCULAR_RANGE = 0x40
+    SPINOUT_DETECTED = 0x80
+
+
+class Firmware(NamedTuple):
+    """An ODrive v3 firmware version; tuples compare in release order."""
+
+    major: int
+    minor: int
+    patch: int
+
+    @classmethod
+    def parse(cls, text: str) -> Firmware:
+        """Parse ``"0.5.6"`` (an optional leading ``v`` or ``fw-v`` is accepted)."""
+        raw = str(text).strip().removeprefix("fw-").removeprefix("v")
+        parts = raw.split(".")
+        try:
+            version = cls(*(int(p) for p in parts))
+        except (TypeError, ValueError):
+            raise ValueError(f"firmware {text!r}: expected a version like '0.5.6'") from None
+        if not FIRMWARE_OLDEST <= version <= FIRMWARE_NEWEST:
+            raise ValueError(
+                f"firmware {text!r}: CAN Simple layouts are known for 0.5.1 … 0.5.6 only"
+            )
+        return version
+
+    def __str__(self) -> str:
+        return f"{self.major}.{self.minor}.{self.patch}"
+
+
+FIRMWARE_OLDEST = Firmware(0, 5, 1)
+FIRMWARE_NEWEST = Firmware(0, 5, 6)
+#: First firmware that answers a getter sent as a zero-length data frame.
+FIRMWARE_DLC0_GETTERS = Firmware(0, 5, 5)
+
+#: Commands that exist only from a given firmware on.
+_INTRODUCED: dict[CmdId, Firmware] = {
+    CmdId.SET_LINEAR_COUNT: Firmware(0, 5, 2),
+    CmdId.SET_POS_GAIN: Firmware(0, 5, 4),
+    CmdId.SET_VEL_GAINS: Firmware(0, 5, 4),
+    CmdId.GET_ADC_VOLTAGE: Firmware(0, 5, 6),
+    CmdId.GET_CONTROLLER_ERROR: Firmware(0, 5, 6),
+}
+
+#: Call-and-response getters: a request is an RTR frame (any firmware) or, from
+#: 0.5.5, a zero-length data frame. Get_ADC_Voltage is not here: its request is
+#: a data frame carrying the GPIO number.
+GETTERS: frozenset[CmdId] = frozenset(
+    {
+        CmdId.GET_MOTOR_ERROR,
+        CmdId.GET_ENCODER_ERROR,
+        CmdId.GET_SENSORLESS_ERROR,
+        CmdId.GET_ENCODER_ESTIMATES,
+        CmdId.GET_ENCODER_COUNT,
+        CmdId.GET_IQ,
+        CmdId.GET_SENSORLESS_ESTIMATES,
+        CmdId.GET_BUS_VOLTAGE_CURRENT,
+        CmdId.GET_CONTROLLER_ERROR,
+    }
+)
+
+
+def supports(cmd: CmdId, firmware: Firmware) -> bool:
+    """Whether ``firmware`` implements command ``cmd``."""
+    return firmware >= _INTRODUCED.get(cmd, FIRMWARE_OLDEST)
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One standard-ID CAN frame, independent of any CAN library.
+
+    ``dlc`` is the data length code: ``len(data)`` for a data frame; for a
+    remote (RTR) frame it is the length of the reply asked for.
+    """
+
+    arbitration_id: int
+    data: bytes = b""
+    is_remote: bool = False
+    dlc: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.arbitration_id <= STANDARD_ID_MAX:
+            raise ValueError(f"arbitration_id 0x{self.arbitration_id:X} is not an 11-bit ID")
+        if len(self.data) > FRAME_LEN:
+            raise ValueError(f"CAN frame data is {len(self.data)} bytes; classic CAN carries 8")
+        if self.is_remote:
+            if self.data:
+                raise ValueError("a remote (RTR) frame carries no data")
+            if not 0 <= self.dlc <= FRAME_LEN:
+                raise ValueError(f"dlc {self.dlc} is outside 0..{FRAME_LEN}")
+        elif self.dlc != len(self.data):
+            object.__setattr__(self, "dlc", len(self.data))
+
+    @property
+    def node_id(self) -> int:
+        return self.arbitration_id >> CMD_ID_BITS
+
+    @property
+    def cmd_id(self) -> int:
+        return self.arbitration_id & CMD_ID_MASK
+
+
+def arbitration_id(node_id: int, cmd: int) -> int:
+    """``node_id << 5 | cmd``, with both checked against their bit widths."""
+    if not 0 <= int(node_id) <= NODE_ID_MAX:
+        raise ValueError(f"node_id {node_id} is outside 0..{NODE_ID_MAX} (6 bits)")
+    if not 0 <= int(cmd) <= CMD_ID_MASK:
+        raise ValueError(f"command id {cmd} is outside 0..{CMD_ID_MASK} (5 bits)")
+    return int(node_id) << CMD_ID_BITS | int(cmd)
+
+
+def split_id(can_id: int) -> tuple[int, int]:
+    """(node_id, cmd_id) of a standard arbitration ID."""
+    if not 0 <= can_id <= STANDARD_ID_MAX:
+        raise ValueError(f"arbitration_id 0x{can_id:X} is not an 11-bit ID")
+    return can_id >> CMD_ID_BITS, can_id & CMD_ID_MASK
+
+
+# ------------------------------------------------------------------------ value checks
+
+
+def _finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} = {value!r}: refusing to send a non-finite value to an ODrive")
+    if abs(value) > 3.4028234663852886e38:
+        raise ValueError(f"{name} = {value!r} does not fit an IEEE-754 single")
+    return value
+
+
+def _int_range(name: str, value: int, lo: int, hi: int) -> int:
+    if isinstance(value, float) and not value.is_integer():
+        raise ValueError(f"{name} = {value!r} must be an integer")
+    value = int(value)
+    if not lo <= value <= hi:
+        raise ValueError(f"{name} = {value} is outside {lo}..{hi}")
+    return value
+
+
+def _scaled_i16(name: str, value: float, scale: float) -> int:
+    raw = round(_finite(name, value) / scale)
+    if not -0x8000 <= raw <= 0x7FFF:
+        raise ValueError(
+            f"{name} = {value} does not fit the int16 × {scale} signal "
+            f"({-0x8000 * scale:g} … {0x7FFF * scale:g})"
+        )
+    return raw
+
+
+def _pad(payload: bytes) -> bytes:
+    return payload.ljust(FRAME_LEN, b"\x00")
+
+
+# ---------------------------------------------------------------- host → axis commands
+#
+# Each command is a small frozen record; ``encode`` turns it into a Frame. The
+# records double as what ``decode_command`` returns, so a simulated node sees
+# exactly the types the driver sent.
+
+
+@dataclass(frozen=True, slots=True)
+class Estop:
+    CMD: ClassVar[CmdId] = CmdId.ESTOP
+
+
+@dataclass(frozen=True, slots=True)
+class SetAxisNodeId:
+    CMD: ClassVar[CmdId] = CmdId.SET_AXIS_NODE_ID
+    node_id: int
+
+
+@dataclass(frozen=True, slots=True)
+class SetAxisState:
+    CMD: ClassVar[CmdId] = CmdId.SET_AXIS_STATE
+    requested_state: AxisState
+
+
+@dataclass(frozen=True, slots=True)
+class SetControllerMode:
+    CMD: ClassVar[CmdId] = CmdId.SET_CONTROLLER_MODE
+    control_mode: ControlMode
+    input_mode: InputMode
+
+
+@dataclass(frozen=True, slots=True)
+class SetInputPos:
+    """Position setpoint [turn]; feed-forwards travel as int16 × 0.001."""
+
+    CMD: ClassVar[CmdId] = CmdId.SET_INPUT_POS
+    input_pos: float
+    vel_ff: float = 0.0  # turn/s
+    torque_ff: float = 0.0  # Nm
+
+
+@dataclass(frozen=True, slots=True)
+class SetInputVel:
+    CMD: ClassVar[CmdId] = CmdId.SET_INPUT_VEL
+    input_vel: float  # turn/s (the 0.5.6 DBC mislabels the unit as rev)
+    input_torque_ff: float = 0.0  # Nm
+
+
+@dataclass(frozen=True, slots=True)
+class SetInputTorque:
+    CMD: ClassVar[CmdId] = CmdId.SET_INPUT_TORQUE
+    input_torque: float  # Nm
+
+
+@dataclass(frozen=True, slots=True)
+class SetLimits:
+    """0x00F from 0.5.2 on: velocity limit [turn/s] and current limit [A]."""
+
+    CMD: ClassVar[CmdId] = CmdId.SET_LIMITS
+    velocity_limit: float
+    current_limit: float
+
+
+@dataclass(frozen=True, slots=True)
+class SetVelLimit:
+    """0x00F in 0.5.1: velocity limit [turn/s] only."""
+
+    CMD: ClassVar[CmdId] = CmdId.SET_LIMITS
+    velocity_limit: float
+
+
+@dataclass(frozen=True, slots=True)
+class StartAnticogging:
+    CMD: ClassVar[CmdId] = CmdId.START_ANTICOGGING
+
+
+@dataclass(frozen=True, slots=True)
+class SetTrajVelLimit:
+    CMD: ClassVar[CmdId] = CmdId.SET_TRAJ_VEL_LIMIT
+    traj_vel_limit: float
+
+
+@dataclass(frozen=True, slots=True)
+class SetTrajAccelLimits:
+    CMD: ClassVar[CmdId] = CmdId.SET_TRAJ_ACCEL_LIMITS
+    traj_accel_limit: float
+    traj_decel_limit: float
+
+
+@dataclass(frozen=True, slots=True)
+class SetTrajInertia:
+    CMD: ClassVar[CmdId] = CmdId.SET_TRAJ_INERTIA
+    traj_inertia: float
+
+
+@dataclass(frozen=True, slots=True)
+class Reboot:
+    """Resets the whole board (both axes), not one axis."""
+
+    CMD: ClassVar[CmdId] = CmdId.REBOOT
+
+
+@dataclass(frozen=True, slots=True)
+class ClearErrors:
+    """0.5.2+ clears every error on the board (both axes); 0.5.1 cleared one axis."""
+
+    CMD: ClassVar[CmdId] = CmdId.CLEAR_ERRORS
+
+
+@dataclass(frozen=True, slots=True)
+class SetLinearCount:
+    CMD: ClassVar[CmdId] = CmdId.SET_LINEAR_COUNT
+    position: int  # counts
+
+
+@dataclass(frozen=True, slots=True)
+class SetPosGain:
+    CMD: ClassVar[CmdId] = CmdId.SET_POS_GAIN
+    pos_gain: float
+
+
+@dataclass(frozen=True, slots=True)
+class SetVelGains:
+    CMD: ClassVar[CmdId] = CmdId.SET_VEL_GAINS
+    vel_gain: float
+    vel_integrator_gain: float
+
+
+@dataclass(frozen=True, slots=True)
+class GetAdcVoltage:
+    """Get_ADC_Voltage request: a *data* frame whose byte 0 is the GPIO number."""
+
+    CMD: ClassVar[CmdId] = CmdId.GET_ADC_VOLTAGE
+    gpio: int
+
+
+@dataclass(frozen=True, slots=True)
+class Request:
+    """A getter request (RTR, or a zero-length data frame from 0.5.5)."""
+
+    cmd: CmdId
+    remote: bool = True
+
+
+Command = Union[
+    Estop,
+    SetAxisNodeId,
+    SetAxisState,
+    SetControllerMode,
+    SetInputPos,
+    SetInputVel,
+    SetInputTorque,
+    SetLimits,
+    SetVelLimit,
+    StartAnticogging,
+    SetTrajVelLimit,
+    SetTrajAccelLimits,
+    SetTrajInertia,
+    Reboot,
+    ClearErrors,
+    SetLinearCount,
+    SetPosGain,
+    SetVelGains,
+    GetAdcVoltage,
+    Request,
+]
+
+_NO_PAYLOAD = (Estop, StartAnticogging, Reboot, ClearErrors)
+_ONE_FLOAT = {
+    SetInputTorque: "input_torque",
+    SetVelLimit: "velocity_limit",
+    SetTrajVelLimit: "traj_vel_limit",
+    SetTrajInertia: "traj_inertia",
+    SetPosGain: "pos_gain",
+}
+_TWO_FLOATS = {
+    SetInputVel: ("input_vel", "input_torque_ff"),
+    SetLimits: ("velocity_limit", "current_limit"),
+    SetTrajAccelLimits: ("traj_accel_limit", "traj_decel_limit"),
+    SetVelGains: ("vel_gain", "vel_integrator_gain"),
+}
+
+
+def _payload(command: Command) -> bytes:
+    """The unpadded payload of a command; validates every value."""
+    kind = type(command)
+    if isinstance(command, _NO_PAYLOAD):
+        return b""
+    if kind in _ONE_FLOAT:
+        name = _ONE_FLOAT[kind]
+        return struct.pack("<f", _finite(name, getattr(command, name)))
+    if kind in _TWO_FLOATS:
+        a, b = _TWO_FLOATS[kind]
+        return struct.pack("<ff", _finite(a, getattr(command, a)), _finite(b, getattr(command, b)))
+    if isinstance(command, SetAxisState):
+        state = AxisState(command.requested_state)
+        return struct.pack("<I", state)
+    if isinstance(command, SetAxisNodeId):
+        return struct.pack("<I", _int_range("node_id", command.node_id, 0, NODE_ID_MAX))
+    if isinstance(command, SetControllerMode):
+        return struct.pack(
+            "<ii", ControlMode(command.control_mode), InputMode(command.input_mode)
+        )
+    if isinstance(command, SetInputPos):
+        return struct.pack(
+            "<fhh",
+            _finite("input_pos", command.input_pos),
+            _scaled_i16("vel_ff", command.vel_ff, 0.001),
+            _scaled_i16("torque_ff", command.torque_ff, 0.001),
+        )
+    if isinstance(command, SetLinearCount):
+        return struct.pack("<i", _int_range("position", command.position, -(2**31), 2**31 - 1))
+    if isinstance(command, GetAdcVoltage):
+        return struct.pack("<B", _int_range("gpio", command.gpio, 0, 255))
+    raise TypeError(f"not an ODrive command: {command!r}")
+
+
+def encode(node_id: int, command: Command, firmware: Firmware = FIRMWARE_NEWEST) -> Frame:
+    """The frame that sends ``command`` to axis ``node_id`` running ``firmware``."""
+    if isinstance(command, Request):
+        cmd = CmdId(command.cmd)
+        if cmd not in GETTERS:
+            raise ValueError(f"{cmd.name} is not a call-and-response getter")
+        if not supports(cmd, firmware):
+            raise ValueError(f"{cmd.name} does not exist before firmware {_INTRODUCED[cmd]}")
+        can_id = arbitration_id(node_id, cmd)
+        if command.remote:
+            return Frame(can_id, b"", is_remote=True, dlc=FRAME_LEN)
+        if firmware < FIRMWARE_DLC0_GETTERS:
+            raise ValueError(
+                f"firmware {firmware} answers getters only to RTR frames (DLC 0 needs 0.5.5+)"
+            )
+        return Frame(can_id, b"")
+    cmd = command.CMD
+    if isinstance(command, SetLimits) and firmware < Firmware(0, 5, 2):
+        raise ValueError("firmware 0.5.1 has Set_Vel_Limit (one float) at 0x00F, not Set_Limits")
+    if isinstance(command, SetVelLimit) and firmware >= Firmware(0, 5, 2):
+        raise ValueError(f"firmware {firmware} has Set_Limits (velocity, current) at 0x00F")
+    if not supports(cmd, firmware):
+        raise ValueError(f"{cmd.name} does not exist before firmware {_INTRODUCED[cmd]}")
+    payload = _payload(command)
+    return Frame(arbitration_id(node_id, cmd), _pad(payload) if payload else b"")
+
+
+def decode_command(frame: Frame, firmware: Firmware = FIRMWARE_NEWEST) -> Command | None:
+    """Read a host → axis frame the way firmware ``firmware`` would.
+
+    Returns None for frames the firmware ignores (reserved IDs, Heartbeat sent
+    to an axis, a getter the firmware would not answer, unknown commands).
+    Raises ``ValueError`` for a frame too short for its command.
+    """
+    try:
+        cmd = CmdId(frame.cmd_id)
+    except ValueError:
+        return None
+    if not supports(cmd, firmware):
+        return None
+    if cmd in GETTERS:
+        if frame.is_remote:
+            return Request(cmd, remote=True)
+        if frame.dlc == 0 and firmware >= FIRMWARE_DLC0_GETTERS:
+            return Request(cmd, remote=False)
+        return None
+    if frame.is_remote or cmd in (CmdId.CANOPEN_NMT, CmdId.HEARTBEAT, CmdId.SET_AXIS_STARTUP_CONFIG):
+        return None
+    data = frame.data
+
+    def need(n: int) -> bytes:
+        if len(data) < n:
+            raise ValueError(f"{cmd.name} needs {n} data bytes, frame has {len(data)}")
+        return data[:n]
+
+    if cmd is CmdId.ESTOP:
+        return Estop()
+    if cmd is CmdId.START_ANTICOGGING:
+        return StartAnticogging()
+    if cmd is CmdId.REBOOT:
+        return Reboot()
+    if cmd is CmdId.CLEAR_ERRORS:
+        return ClearErrors()
+    if cmd is CmdId.SET_AXIS_NODE_ID:
+        return SetAxisNodeId(struct.unpack("<I", need(4))[0])
+    if cmd is CmdId.SET_AXIS_STATE:
+        raw = struct.unpack("<i", need(4))[0]
+        try:
+            return SetAxisState(AxisState(raw))
+        except ValueError:
+            raise ValueError(f"SET_AXIS_STATE carries unknown state {raw}") from None
+    if cmd is CmdId.SET_CONTROLLER_MODE:
+        control, inp = struct.unpack("<ii", need(8))
+        return SetControllerMode(ControlMode(control), InputMode(inp))
+    if cmd is CmdId.SET_INPUT_POS:
+        pos, vel_ff, torque_ff = struct.unpack("<fhh", need(8))
+        return SetInputPos(pos, vel_ff * 0.001, torque_ff * 0.001)
+    if cmd is CmdId.SET_INPUT_VEL:
+        return SetInputVel(*struct.unpack("<ff", need(8)))
+    if cmd is CmdId.SET_INPUT_TORQUE:
+        return SetInputTorque(*struct.unpack("<f", need(4)))
+    if cmd is CmdId.SET_LIMITS:
+        if firmware < Firmware(0, 5, 2):
+            return SetVelLimit(*struct.unpack("<f", need(4)))
+        return SetLimits(*struct.unpack("<ff", need(8)))
+    if cmd is CmdId.SET_TRAJ_VEL_LIMIT:
+        return SetTrajVelLimit(*struct.unpack("<f", need(4)))
+    if cmd is CmdId.SET_TRAJ_ACCEL_LIMITS:
+        return SetTrajAccelLimits(*struct.unpack("<ff", need(8)))
+    if cmd is CmdId.SET_TRAJ_INERTIA:
+        return SetTrajInertia(*struct.unpack("<f", need(4)))
+    if cmd is CmdId.SET_LINEAR_COUNT:
+        return SetLinearCount(*struct.unpack("<i", need(4)))
+    if cmd is CmdId.SET_POS_GAIN:
+        return SetPosGain(*struct.unpack("<f", need(4)))
+    if cmd is CmdId.SET_VEL_GAINS:
+        return SetVelGains(*struct.unpack("<ff", need(8)))
+    if cmd is CmdId.GET_ADC_VOLTAGE:
+        return GetAdcVoltage(need(1)[0])
+    return None
+
+
+# ------------------------------------------------------------------ axis → host replies
+
+
+def _state(raw: int) -> AxisState | int:
+    try:
+        return AxisState(raw)
+    except ValueError:
+        return raw
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """Cyclic status (default every 100 ms).
+
+    Flags a firmware does not report are ``None``: 0.5.1/0.5.2 send none, and
+    0.5.3–0.5.5 report only ``trajectory_done``.
+    """
+
+    CMD: ClassVar[CmdId] = CmdId.HEARTBEAT
+    axis_error: AxisError
+    axis_state: AxisState | int
+    motor_error_flag: bool | None = None
+    encoder_error_flag: bool | None = None
+    controller_error_flag: bool | None = None
+    trajectory_done: bool | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class EncoderEstimates:
+    """Cyclic (default every 10 ms) or on request: position [turn], velocity [turn/s]."""
+
+    CMD: ClassVar[CmdId] = CmdId.GET_ENCODER_ESTIMATES
+    pos_estimate: float
+    vel_estimate: float
+
+
+@dataclass(frozen=True, slots=True)
+class MotorErrorReply:
+    CMD: ClassVar[CmdId] = CmdId.GET_MOTOR_ERROR
+    motor_error: MotorError
+
+
+@dataclass(frozen=True, slots=True)
+class EncoderErrorReply:
+    CMD: ClassVar[CmdId] = CmdId.GET_ENCODER_ERROR
+    encoder_error: EncoderError
+
+
+@dataclass(frozen=True, slots=True)
+class SensorlessErrorReply:
+    CMD: ClassVar[CmdId] = CmdId.GET_SENSORLESS_ERROR
+    sensorless_error: int
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerErrorReply:
+    CMD: ClassVar[CmdId] = CmdId.GET_CONTROLLER_ERROR
+    controller_error: ControllerError
+
+
+@dataclass(frozen=True, slots=True)
+class EncoderCount:
+    CMD: ClassVar[CmdId] = CmdId.GET_ENCODER_COUNT
+    shadow_count: int
+    count_in_cpr: int
+
+
+@dataclass(frozen=True, slots=True)
+class Iq:
+    CMD: ClassVar[CmdId] = CmdId.GET_IQ
+    iq_setpoint: float
+    iq_measured: float
+
+
+@dataclass(frozen=True, slots=True)
+class SensorlessEstimates:
+    CMD: ClassVar[CmdId] = CmdId.GET_SENSORLESS_ESTIMATES
+    pos_estimate: float
+    vel_estimate: float
+
+
+@dataclass(frozen=True, slots=True)
+class BusVoltageCurrent:
+    """0x017 reply in 0.5.6 (board level: either node of the board answers)."""
+
+    CMD: ClassVar[CmdId] = CmdId.GET_BUS_VOLTAGE_CURRENT
+    bus_voltage: float
+    bus_current: float
+
+
+@dataclass(frozen=True, slots=True)
+class VbusVoltage:
+    """0x017 reply before 0.5.6 (Get_Vbus_Voltage)."""
+
+    CMD: ClassVar[CmdId] = CmdId.GET_BUS_VOLTAGE_CURRENT
+    bus_voltage: float
+
+
+@dataclass(frozen=True, slots=True)
+class AdcVoltage:
+    CMD: ClassVar[CmdId] = CmdId.GET_ADC_VOLTAGE
+    voltage: float
+
+
+Reply = Union[
+    Heartbeat,
+    EncoderEstimates,
+    MotorErrorReply,
+    EncoderErrorReply,
+    SensorlessErrorReply,
+    ControllerErrorReply,
+    EncoderCount,
+    Iq,
+    SensorlessEstimates,
+    BusVoltageCurrent,
+    VbusVoltage,
+    AdcVoltage,
+]
+
+
+def encode_reply(node_id: int, reply: Reply, firmware: Firmware = FIRMWARE_NEWEST) -> Frame:
+    """The frame an axis running ``firmware`` sends for ``reply`` (always 8 bytes)."""
+    if isinstance(reply, Heartbeat):
+        state = int(reply.axis_state)
+        _int_range("axis_state", state, 0, 255)
+        error = _int_range("axis_error", int(reply.axis_error), 0, 2**32 - 1)
+        if firmware < Firmware(0, 5, 3):
+            data = struct.pack("<II", error, state)
+        else:
+            traj = 0x80 if reply.trajectory_done else 0
+            if firmware < Firmware(0, 5, 6):
+                flags = (0, 0, traj)  # motor/encoder bytes reserved, sent as zero
+            else:
+                flags = (
+                    int(bool(reply.motor_error_flag)),
+                    int(bool(reply.encoder_error_flag)),
+                    int(bool(reply.controller_error_flag)) | traj,
+                )
+            data = struct.pack("<IBBBB", error, state, *flags)
+    elif isinstance(reply, (EncoderEstimates, SensorlessEstimates)):
+        data = struct.pack(
+            "<ff", _finite("pos_estimate", reply.pos_estimate), _finite("vel_estimate", reply.vel_estimate)
+        )
+    elif isinstance(reply, MotorErrorReply):
+        width = 32 if firmware < Firmware(0, 5, 2) else 64
+        value = _int_range("motor_error", int(reply.motor_error), 0, 2**width - 1)
+        data = struct.pack("<I" if width == 32 else "<Q", value)
+    elif isinstance(reply, (EncoderErrorReply, SensorlessErrorReply, ControllerErrorReply)):
+        value = int(getattr(reply, fields(reply)[0].name))
+        data = struct.pack("<I", _int_range("error", value, 0, 2**32 - 1))
+    elif isinstance(reply, EncoderCount):
+        data = struct.pack("<ii", reply.shadow_count, reply.count_in_cpr)
+    elif isinstance(reply, Iq):
+        data = struct.pack("<ff", _finite("iq_setpoint", reply.iq_setpoint), _finite("iq_measured", reply.iq_measured))
+    elif isinstance(reply, BusVoltageCurrent):
+        if firmware < Firmware(0, 5, 6):
+            raise ValueError(f"firmware {firmware} answers 0x017 with Vbus voltage only")
+        data = struct.pack("<ff", _finite("bus_voltage", reply.bus_voltage), _finite("bus_current", reply.bus_current))
+    elif isinstance(reply, VbusVoltage):
+        if firmware >= Firmware(0, 5, 6):
+            raise ValueError("firmware 0.5.6 answers 0x017 with bus voltage and current")
+        data = struct.pack("<f", _finite("bus_voltage", reply.bus_voltage))
+    elif isinstance(reply, AdcVoltage):
+        data = struct.pack("<f", _finite("voltage", reply.voltage))
+    else:
+        raise TypeError(f"not an ODrive reply: {reply!r}")
+    if not supports(reply.CMD, firmware):
+        raise ValueError(f"{reply.CMD.name} does not exist before firmware {_INTRODUCED[reply.CMD]}")
+    return Frame(arbitration_id(node_id, reply.CMD), _pad(data))
+
+
+def decode_reply(frame: Frame, firmware: Firmware = FIRMWARE_NEWEST) -> Reply | None:
+    """Read an axis → host frame; None for a request, or an ID that carries no reply.
+
+    Raises ``ValueError`` for a reply shorter than its layout.
+    """
+    if frame.is_remote:
+        return None
+    try:
+        cmd = CmdId(frame.cmd_id)
+    except ValueError:
+        return None
+    if not supports(cmd, firmware):
+        return None
+    data = frame.data
+
+    def need(n: int) -> bytes:
+        if len(data) < n:
+            raise ValueError(f"{cmd.name} reply needs {n} data bytes, frame has {len(data)}")
+        return data[:n]
+
+    if cmd is CmdId.HEARTBEAT:
+        raw = need(8)
+        error = AxisError(struct.unpack_from("<I", raw)[0])
+        if firmware < Firmware(0, 5, 3):
+            return Heartbeat(error, _state(struct.unpack_from("<I", raw, 4)[0]))
+        state = _state(raw[4])
+        trajectory_done = bool(raw[7] & 0x80)
+        if firmware < Firmware(0, 5, 6):
+            return Heartbeat(error, state, trajectory_done=trajectory_done)
+        return Heartbeat(
+            error,
+            state,
+            motor_error_flag=bool(raw[5] & 0x01),
+            encoder_error_flag=bool(raw[6] & 0x01),
+            controller_error_flag=bool(raw[7] & 0x01),
+            trajectory_done=trajectory_done,
+        )
+    if cmd is CmdId.GET_ENCODER_ESTIMATES:
+        return EncoderEstimates(*struct.unpack("<ff", need(8)))
+    if cmd is CmdId.GET_MOTOR_ERROR:
+        if firmware < Firmware(0, 5, 2):
+            return MotorErrorReply(MotorError(struct.unpack("<I", need(4))[0]))
+        return MotorErrorReply(MotorError(struct.unpack("<Q", need(8))[0]))
+    if cmd is CmdId.GET_ENCODER_ERROR:
+        return EncoderErrorReply(EncoderError(struct.unpack("<I", need(4))[0]))
+    if cmd is CmdId.GET_SENSORLESS_ERROR:
+        return SensorlessErrorReply(struct.unpack("<I", need(4))[0])
+    if cmd is CmdId.GET_CONTROLLER_ERROR:
+        return ControllerErrorReply(ControllerError(struct.unpack("<I", need(4))[0]))
+    if cmd is CmdId.GET_ENCODER_COUNT:
+        return EncoderCount(*struct.unpack("<ii", need(8)))
+    if cmd is CmdId.GET_IQ:
+        return Iq(*struct.unpack("<ff", need(8)))
+    if cmd is CmdId.GET_SENSORLESS_ESTIMATES:
+        return SensorlessEstimates(*struct.unpack("<ff", need(8)))
+    if cmd is CmdId.GET_BUS_VOLTAGE_CURRENT:
+        if firmware < Firmware(0, 5, 6):
+            return VbusVoltage(*struct.unpack("<f", need(4)))
+        return BusVoltageCurrent(*struct.unpack("<ff", need(8)))
+    if cmd is CmdId.GET_ADC_VOLTAGE:
+        return AdcVoltage(*struct.unpack("<f", need(4)))
+    return None
+
+
+# ---------------------------------------------------------------------- bus arithmetic
+
+
+def frame_bits(data_len: int, *, extended: bool = False, worst_case_stuffing: bool = True) -> int:
+    """Bits one classic CAN data frame occupies on the wire, interframe space included.
+
+    Fixed part of a standard frame: SOF 1 + ID 11 + RTR 1 + IDE 1 + r0 1 + DLC 4
+    + data 8n + CRC 15 + CRC delimiter 1 + ACK 2 + EOF 7 + IFS 3 = 47 + 8n bits.
+    Bit stuffing covers SOF … CRC (g + 8n bits, g = 34 standard / 54 extended)
+    and adds at most ⌊(g + 8n − 1)/4⌋ bits (Davis et al., "Controller Area
+    Network (CAN) schedulability analysis", 2007). An 8-byte standard frame is
+    111 bits unstuffed and 135 bits worst case.
+    """
+    n = _int_range("data_len", data_len, 0, FRAME_LEN)
+    g = 54 if extended else 34
+    bits = g + 8 * n + 13
+    if worst_case_stuffing:
+        bits += (g + 8 * n - 1) // 4
+    return bits
+
+
+def bus_load(frames_per_s: dict[int, float], bitrate: int, *, worst_case_stuffing: bool = True) -> float:
+    """Fraction of ``bitrate`` used by ``{data_len: frames per second}`` of standard frames."""
+    if bitrate <= 0:
+        raise ValueError(f"bitrate {bitrate} must be positive")
+    bits = sum(rate * frame_bits(n, worst_case_stuffing=worst_case_stuffing) for n, rate in frames_per_s.items())
+    return bits / bitrate
