@@ -3,8 +3,8 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-# Usage analytics of third-party tools stay off (rerun's SDK and CLI).
-export RERUN_ANALYTICS := 0
+# Usage analytics stay off: rerun's viewer/CLI is told `analytics disable` at install, and its
+# SDK's own performance telemetry is off by environment.
 export TELEMETRY_ENABLED := false
 
 .PHONY: test demo venv clean csharp-test
@@ -15,6 +15,7 @@ $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	@$(BIN)/python -m pip install -q --upgrade pip
 	@$(BIN)/python -m pip install -q -e ".[test]"
+	@$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
 	@touch $(STAMP)
 
 test: $(STAMP)

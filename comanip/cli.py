@@ -16,12 +16,14 @@ import sys
 # name -> (module, one-line help). Keep sorted by the order a lab meets them.
 COMMANDS: dict[str, tuple[str, str]] = {
     "tasksets": ("task_sets.cli", "enumerate, count, rank, sample and plan the valid task sets"),
+    "replay": ("experiment_server.recording.replay_cli", "rebuild a session's rerun recording from its MCAP and open or write it"),
+    "recover": ("experiment_server.recording.recover_cli", "salvage an MCAP file whose writer was killed"),
 }
 
 
 def _disable_analytics() -> None:
-    """Third-party usage analytics are off unless the user turns them on."""
-    os.environ.setdefault("RERUN_ANALYTICS", "0")
+    """Third-party telemetry is off unless the user turns it on (rerun's viewer analytics are
+    disabled by experiment_server.recording.rerun_cli before any viewer starts)."""
     os.environ.setdefault("TELEMETRY_ENABLED", "false")
 
 
