@@ -1,0 +1,1 @@
+"""Pure kinematics: poses and the Δp estimate, constant-curvature joints, swerve modules."""
