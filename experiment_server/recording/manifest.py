@@ -1,0 +1,70 @@
+"""Provenance manifest of a session folder: what produced these files, from what, with which seeds.
+
+Written at session start and rewritten at the end (with the clock offsets seen), atomically, so a
+crash never leaves a half-written manifest. Host names are recorded as the operator configured
+them (device names), never user accounts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+MANIFEST_NAME = "manifest.json"
+
+
+def _git_commit(repo: Path) -> str | None:
+    try:
+        out = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        return None
+    return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def build_manifest(*, session_id: str, participant_id: str, study_path: Path, seeds: dict[str, Any],
+                   hosts: dict[str, str], clock_offsets: dict[str, dict[str, int]] | None = None,
+                   extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    from comanip import __version__
+
+    repo = Path(__file__).resolve().parents[2]
+    return {
+        "format": "comanip-session/1",
+        "session_id": session_id,
+        "participant_id": participant_id,
+        "software": {"name": "comanip", "version": __version__, "commit": _git_commit(repo),
+                     "python": sys.version.split()[0], "platform": platform.platform()},
+        "study": {"file": Path(study_path).name, "sha256": file_sha256(study_path)},
+        "seeds": seeds,
+        "hosts": hosts,
+        "clock_offsets": clock_offsets or {},
+        "written_at_unix_ns": time.time_ns(),
+        **(extra or {}),
+    }
+
+
+def write_manifest(folder: Path, manifest: dict[str, Any]) -> Path:
+    """Atomic write: a temp file in the same folder, fsync, rename."""
+    path = Path(folder) / MANIFEST_NAME
+    tmp = path.with_suffix(".json.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(manifest, f, indent=2, sort_keys=True)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
