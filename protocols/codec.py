@@ -45,6 +45,12 @@ class UnknownType(ProtocolError):
     reason = "unknown_type"
 
 
+class UnexpectedType(UnknownType):
+    """A known type that has no business on this link (e.g. gateway_state sent to the headset port)."""
+
+    reason = "unexpected_type"
+
+
 class VersionMismatch(ProtocolError):
     reason = "wrong_version"
 
@@ -84,9 +90,11 @@ def decode(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES,
     if len(data) > max_bytes:
         raise OversizedMessage(f"{len(data)} bytes > limit {max_bytes}")
     try:
-        obj = json.loads(data)
+        obj = json.loads(data, parse_constant=_reject_constant)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MalformedMessage(f"not JSON: {exc}") from None
+    except RecursionError:
+        raise MalformedMessage("not JSON: nested too deeply") from None
     try:
         envelope_validator()(obj)
     except fastjsonschema.JsonSchemaValueException as exc:
@@ -94,7 +102,13 @@ def decode(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES,
     if obj["version"] not in versions:
         raise VersionMismatch(f"version {obj['version']} not in supported {list(versions)}")
     check_payload(obj["type"], obj["payload"])
-    return Message(obj["type"], obj["version"], obj["seq"], obj["stamp_ns"], obj["payload"])
+    # JSON Schema counts 3.0 as an integer; hand the rest of the program real ints.
+    return Message(obj["type"], int(obj["version"]), int(obj["seq"]), int(obj["stamp_ns"]), obj["payload"])
+
+
+def _reject_constant(name: str) -> float:
+    """NaN and Infinity are not JSON (RFC 8259) and must never reach a pose or a controller."""
+    raise json.JSONDecodeError(f"{name} is not allowed", name, 0)
 
 
 class Encoder:
@@ -142,7 +156,7 @@ class Inbox:
         try:
             msg = decode(data, max_bytes=self.max_bytes, versions=self.versions)
             if self.expected is not None and msg.type not in self.expected:
-                raise UnknownType(f"type {msg.type!r} is not expected on link {self.link}")
+                raise UnexpectedType(f"type {msg.type!r} is not expected on link {self.link}")
         except ProtocolError as exc:
             self.rejected[exc.reason] += 1
             self._log.warning("%s: rejected message from %s (%s): %s", self.link, peer, exc.reason, exc)

@@ -51,6 +51,8 @@ def message_vectors() -> dict:
          "wire": wire({**first, "type": "tlx_answer", "payload": {
              "prompt_id": "tlx-0", "set_index": 0, "pairwise_choices": [],
              "ratings": {"mental": 33, "physical": 60, "temporal": 40, "performance": 25, "effort": 55, "frustration": 20}}})},
+        {"name": "NaN is not JSON", "reason": "malformed",
+         "wire": wire(first).replace('"ack_seq":17', '"ack_seq":NaN')},
         {"name": "oversized", "reason": "oversized",
          "wire": wire({**first, "payload": {"pad": "x" * MAX_MESSAGE_BYTES}})},
     ]
