@@ -33,6 +33,10 @@ class MetricsError(ValueError):
     """A trajectory or trial that cannot give a metric; the message says why."""
 
 
+class NoCoverage(MetricsError):
+    """The recorded poses do not span the trial (a truncated recording, a pose stream that dropped)."""
+
+
 @dataclass(frozen=True)
 class TrialMetrics:
     """The paper's per-trial numbers plus what is needed to judge them."""
@@ -74,11 +78,11 @@ def clip_to_trial(
     if completed_ns <= go_ns:
         raise MetricsError(f"completion ({completed_ns}) is not after go ({go_ns})")
     if len(t_ns) == 0:
-        raise MetricsError("no CMO pose samples")
+        raise NoCoverage("no CMO pose samples")
     if go_ns < t_ns[0] - EDGE_TOLERANCE_NS or completed_ns > t_ns[-1] + EDGE_TOLERANCE_NS:
         covered = f"{(t_ns[0] - go_ns) / NS_PER_S:+.3f} s .. {(t_ns[-1] - go_ns) / NS_PER_S:+.3f} s"
         span = f"0 .. {(completed_ns - go_ns) / NS_PER_S:.3f} s"
-        raise MetricsError(f"CMO poses cover {covered} from go, the trial needs {span}")
+        raise NoCoverage(f"CMO poses cover {covered} from go, the trial needs {span}")
     inside = (t_ns > go_ns) & (t_ns < completed_ns)
     ends_t = np.array([go_ns, completed_ns], dtype=np.int64)
     ends_x = [_interp_at(t_ns, x, int(e)) for e in ends_t]
