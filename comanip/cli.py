@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tasksets": ("task_sets.cli", "enumerate, count, rank, sample and plan the valid task sets"),
     "replay": ("experiment_server.recording.replay_cli", "rebuild a session's rerun recording from its MCAP and open or write it"),
     "recover": ("experiment_server.recording.recover_cli", "salvage an MCAP file whose writer was killed"),
+    "analyze": ("analysis.cli", "compute the paper's metrics, tables and figures from recorded sessions"),
 }
 
 
