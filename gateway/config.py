@@ -25,6 +25,7 @@ __all__ = [
     "Condition",
     "ConfigError",
     "DeadbandShape",
+    "JointSimParams",
     "LeaderParams",
     "MracGains",
     "ModuleGeometry",
@@ -231,14 +232,14 @@ class MracGains:
     tau_ref: float = 1.0  # s, reference-model time constant
     zeta_ref: float = 1.0
     lam: float = 5.0  # 1/s, sliding-surface slope Lambda
-    k_d: float = 40.0  # kPa s/rad
-    gamma: tuple[float, float, float, float] = (20.0, 60.0, 300.0, 600.0)  # for [q_r'', q_r', q, 1]
+    k_d: float = 10.0  # kPa s/rad, chosen
+    gamma: tuple[float, float, float, float] = (1.0, 5.0, 50.0, 50.0)  # for [q_r'', q_r', q, 1], chosen
     theta0: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     rate_cutoff_hz: float = 10.0  # low-pass on the differentiated joint angle
     steady_angle_tol: float = math.radians(1.0)
     steady_rate_tol: float = math.radians(2.0)  # rad/s
     steady_hold_s: float = 2.0
-    kpa_per_torque: float = 1.0  # torque is in kPa of pair differential (as BYU's p = 200 ± tau)
+    kpa_per_torque: float = 1.0  # torque is the pair's ± pressure offset in kPa (as BYU's p = 200 ± tau)
     p_min_kpa: float = 10.0  # chosen: keep every bellows inflated
     p_max_kpa: float = 200.0  # the paper's regulator limit
 
@@ -296,6 +297,26 @@ class CmoGeometry:
     def yaw_inertia(self) -> float:
         """About the centre, a uniform plate: m (l^2 + w^2) / 12."""
         return self.mass * (self.length**2 + self.width**2) / 12.0
+
+
+@dataclass(frozen=True)
+class JointSimParams:
+    """One simulated bellows coordinate: m q'' + b q' + k (q - rest) + load = c (p+ - p-)/2.
+
+    Chosen to look like a pressurised bellows joint (a few hertz, lightly damped) with
+    the torque unit of MracGains (kPa of pair offset); the controller is not told them.
+    """
+
+    inertia: float = 0.25
+    damping: float = 2.5
+    stiffness: float = 60.0  # per rad
+    rest: float = 0.0  # rad, where the joint sits with equal pair pressures
+    torque_per_kpa: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("inertia", "stiffness", "torque_per_kpa"):
+            _positive(getattr(self, name), f"joint_sim.{name}")
+        _non_negative(self.damping, "joint_sim.damping")
 
 
 @dataclass(frozen=True)
