@@ -1,9 +1,11 @@
 """Count, list, rank and unrank the valid task sets of a spec, exactly.
 
 A *task set* is an ordering of the whole vocabulary. It is *valid* when every
-pose it passes through (after each task) lies inside the closed workspace, and,
-if the spec asks, the last pose is the start. The region is a box, hence
-convex, so a straight task between two poses inside it stays inside.
+pose it passes through (after each task) lies inside the closed workspace. The
+region is a box, hence convex, so a straight task between two poses inside it
+stays inside. The last pose is the sum of all tasks in any order, so the
+spec's end_at_start rule is decided once, when the spec is checked
+(``TaskSpec`` refuses a vocabulary that cannot return to the start).
 
 The counting is a dynamic programme over (position, set of tasks used). The
 position after a prefix is the sum of the tasks in it whatever their order, so
@@ -91,8 +93,6 @@ def _table(spec: TaskSpec) -> _Table:
         y = py[mask] = py[prev] + dy[j]
         yaw = pyaw[mask] = pyaw[prev] + dyaw[j]
         ok[mask] = -hx <= x <= hx and -hy <= y <= hy and (yaw_bound is None or -hyaw <= yaw <= hyaw)
-    if spec.end_at_start:
-        ok[full] = ok[full] and px[full] == 0 and py[full] == 0 and pyaw[full] == 0
     completions = [0] * size
     completions[full] = 1 if ok[full] else 0
     for mask in range(full - 1, -1, -1):
@@ -144,45 +144,31 @@ def waypoints(spec: TaskSpec, task_set: Sequence[str]) -> tuple[Waypoint, ...]:
     return tuple(poses)
 
 
-def is_valid_set(spec: TaskSpec, task_set: Sequence[str]) -> bool:
-    """True when `task_set` orders the whole vocabulary and stays inside the workspace."""
-    try:
-        return _first_invalid_step(spec, task_set) is None
-    except ValueError:
-        return False
-
-
-def _first_invalid_step(spec: TaskSpec, task_set: Sequence[str]) -> int | None:
-    """Index of the first task after which no valid completion exists, or None if valid."""
-    completions = _table(spec).completions
-    mask = 0
-    for step, j in enumerate(_indices(spec, task_set)):
-        mask |= 1 << j
-        if completions[mask] == 0:
-            return step
-    return None
-
-
 def _inside(spec: TaskSpec, pose: Waypoint) -> bool:
     ws = spec.workspace
     return (abs(pose.x) <= ws.half_extent_x and abs(pose.y) <= ws.half_extent_y
             and (ws.half_extent_yaw is None or abs(pose.yaw) <= ws.half_extent_yaw))
 
 
-def _why_invalid(spec: TaskSpec, task_set: Sequence[str]) -> str:
-    """A sentence naming the first pose outside the workspace, or the end rule."""
-    poses = waypoints(spec, task_set)
-    for step, pose in enumerate(poses[1:]):
-        if not _inside(spec, pose):
-            where = f"({format_exact(pose.x)}, {format_exact(pose.y)}" + (f", yaw {format_exact(pose.yaw)}" if spec.has_yaw else "") + ")"
-            return f"after task {step + 1} ({task_set[step]}) the CMO is at {where}, outside the workspace"
-    return "it does not end at the start, as the spec requires"
+def is_valid_set(spec: TaskSpec, task_set: Sequence[str]) -> bool:
+    """True when `task_set` orders the whole vocabulary and stays inside the workspace."""
+    try:
+        return all(_inside(spec, pose) for pose in waypoints(spec, task_set))
+    except ValueError:
+        return False
 
 
 def rank(spec: TaskSpec, task_set: Sequence[str]) -> int:
     """The position of a valid set in the spec's rank order (0 .. count - 1)."""
-    if _first_invalid_step(spec, task_set) is not None:
-        raise ValueError(f"not a valid set: {_why_invalid(spec, task_set)}")
+    poses = waypoints(spec, task_set)
+    for step, pose in enumerate(poses[1:]):
+        if not _inside(spec, pose):
+            where = f"{format_exact(pose.x)}, {format_exact(pose.y)}"
+            if spec.has_yaw:
+                where += f", yaw {format_exact(pose.yaw)}"
+            raise ValueError(
+                f"not a valid set: after task {step + 1} ({task_set[step]}) the CMO is at ({where}), "
+                "outside the workspace")
     table = _table(spec)
     completions = table.completions
     r = 0
