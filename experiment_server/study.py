@@ -26,6 +26,7 @@ from typing import Any, Literal
 import yaml
 
 from task_sets.spec import SpecError, TaskSpec, load_spec_from_mapping
+from task_sets.valid_sets import count_valid_sets
 
 __all__ = [
     "ORDER_SCHEMES",
@@ -139,7 +140,7 @@ class Study:
     consent_form_version: str
     task_spec: TaskSpec
     sets_per_participant: int
-    distinct_sets: bool
+    unique_sets_across_participants: bool
     conditions: tuple[ConditionDef, ...]
     order_scheme: str
     set_conditions: tuple[str, ...]
@@ -367,10 +368,10 @@ def _questionnaire(ctx: _Ctx, raw: Any, path: str, qid: str) -> Questionnaire:
     return Questionnaire(qid, title, tuple(items))
 
 
-_TOP = {"study", "consent", "task_sets", "sets_per_participant", "distinct_sets", "conditions",
+_TOP = {"study", "consent", "task_sets", "sets_per_participant", "unique_sets_across_participants", "conditions",
         "condition_order", "analysis", "familiarization", "timing", "completion", "workspace_origin",
         "questionnaires"}
-_TOP_REQUIRED = _TOP - {"distinct_sets", "workspace_origin"}
+_TOP_REQUIRED = _TOP - {"unique_sets_across_participants", "workspace_origin"}
 
 
 def _build(tree: Any, ctx: _Ctx) -> dict[str, Any]:
@@ -391,8 +392,13 @@ def _build(tree: Any, ctx: _Ctx) -> dict[str, Any]:
         raise StudyError(ctx.source, ctx.line(exc.field), exc.field, exc.message) from None
 
     n_sets = _int(ctx, top["sets_per_participant"], "sets_per_participant", ge=1)
+    n_valid = count_valid_sets(out["task_spec"])
+    if n_sets > n_valid:
+        raise ctx.error("sets_per_participant",
+                        f"{n_sets} different sets are needed but the task_sets spec has only {n_valid} valid set(s)")
     out["sets_per_participant"] = n_sets
-    out["distinct_sets"] = _bool(ctx, top.get("distinct_sets", True), "distinct_sets")
+    out["unique_sets_across_participants"] = _bool(
+        ctx, top.get("unique_sets_across_participants", False), "unique_sets_across_participants")
 
     conditions: list[ConditionDef] = []
     names: dict[str, int] = {}

@@ -49,8 +49,9 @@ workspace_origin:
 
 # The paper: "Participants performed a total of 16 sets".
 sets_per_participant: 16
-# CHOSEN: no set (task order) is repeated within a participant's 16 sets.
-distinct_sets: true
+# A participant's 16 sets are always 16 different task orders. CHOSEN: the paper does not say
+# whether sets were reused across participants; they may be (19 x 16 = 304 draws of 5,664).
+unique_sets_across_participants: false
 
 # The paper varies "the manipulator's relative stiffness as well as the spatial reference point
 # used for the displacement-based controller" between sets, and analyses "six of the 16 sets

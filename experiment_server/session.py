@@ -1,0 +1,916 @@
+"""The session engine: an explicit state machine with no I/O.
+
+Rules of this module (the h11 shape):
+
+- Every transition is a row of `TABLE`: (state, event) -> next state, with an optional guard
+  and the actions to run. Nothing else changes the state; `docs/session-states.md` is drawn
+  from the table by `state_diagram()`, so the documentation cannot drift from the code.
+- The engine is fed events with the time passed in (`handle(event, now_ns)`, `tick(now_ns)`)
+  and returns a `Step`: the *records* to commit to the study database and the *actions* to
+  perform afterwards (publish to the headset, send a gateway command). The runner commits the
+  records and the new snapshot in one transaction before it performs a single action, so a
+  crash can never leave an action done whose cause is not on disk.
+- An event with no row for the current state, a failed guard or a bad answer is refused with a
+  reason and changes nothing (the engine works on a copy of its context). Refused operator
+  actions are still journaled (`OperatorRecord(ok=False)`), because the journal says what the
+  operator tried.
+- The context is plain JSON (`snapshot()`), so a session is restored exactly after a crash;
+  the `restarted` event then makes the interrupted task a new attempt and pauses the session
+  until the operator resumes.
+
+Pause: while paused the phase timers (pause countdown, familiarization limit) are frozen and
+only `resume`, `note`, `end_early`, gateway commands, answers and peer events are taken.
+Pausing (or losing the headset or the robot, or a restart) during a task ends that attempt as
+`aborted` with the reason and the task is run again as a new attempt after the countdown.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import random
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from experiment_server import tlx as tlx_scoring
+from experiment_server.plan import SessionPlan
+from experiment_server.study import Study
+from protocols.poses import pose_in_frame
+
+__all__ = [
+    "ACTIONS_WHILE_PAUSED",
+    "GATEWAY_OPERATOR_COMMANDS",
+    "OPERATOR_ACTIONS",
+    "STATES",
+    "TABLE",
+    "Engine",
+    "Event",
+    "Row",
+    "Step",
+    "state_diagram",
+]
+
+STATES: tuple[str, ...] = (
+    "consent", "pre_survey", "familiarization_setup", "familiarization", "applying_condition",
+    "support_removal", "task_pause", "task_go", "support_return", "tlx", "post_survey", "ended",
+)
+
+# What the operator can do at the console (each is an Event named after the action).
+OPERATOR_ACTIONS: tuple[str, ...] = (
+    "consent", "end_familiarization", "confirm_support_removed", "confirm_support_returned",
+    "pause", "resume", "abort_task", "note", "end_early", "gateway",
+)
+GATEWAY_OPERATOR_COMMANDS: tuple[str, ...] = ("arm", "disarm", "estop", "clear_estop", "zero", "mrac_settle", "mrac_freeze")
+# Everything else an operator does is refused while the session is paused.
+ACTIONS_WHILE_PAUSED: frozenset[str] = frozenset({"resume", "note", "end_early", "gateway"})
+
+TLX_QUESTIONS: dict[str, str] = {
+    "mental": "How mentally demanding was the task?",
+    "physical": "How physically demanding was the task?",
+    "temporal": "How hurried or rushed was the pace of the task?",
+    "performance": "How successful were you in accomplishing what you were asked to do?",
+    "effort": "How hard did you have to work to accomplish your level of performance?",
+    "frustration": "How insecure, discouraged, irritated, stressed, and annoyed were you?",
+}
+
+
+# ----------------------------------------------------------------------------------- events
+
+
+@dataclass(frozen=True)
+class Event:
+    """One input to the engine. `name` selects the table rows; `args` carries the data.
+
+    Operator actions use the action's name (`pause`, `confirm_support_removed`, ...). The others:
+    `survey_answered` {questionnaire, answers, source, prompt_id?}, `tlx_answered` {set_index,
+    ratings, pairwise_choices, source, prompt_id?}, `gateway_ack` {purpose, ok, reason},
+    `task_completed` {set_index, task_index, attempt, entered_ns, confirmed_ns, path_length_m},
+    `timer` {timer}, `headset_connected`, `headset_dropped`, `gateway_ready`, `gateway_stopped`
+    {reason}, `restarted`.
+    """
+
+    name: str
+    args: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_operator(self) -> bool:
+        return self.name in OPERATOR_ACTIONS
+
+
+# ---------------------------------------------------------------------------------- outputs
+
+
+@dataclass(frozen=True)
+class EventRecord:
+    """A session event (journal row and `session_event` message)."""
+
+    event: str
+    state: str
+    detail: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class OperatorRecord:
+    """An operator action, accepted or not (journal row and `operator_action` message)."""
+
+    action: str
+    args: dict[str, Any]
+    ok: bool
+    reason: str
+
+
+@dataclass(frozen=True)
+class ConsentRecord:
+    form_version: str
+    t_ns: int
+
+
+@dataclass(frozen=True)
+class TrialStart:
+    set_index: int
+    task_index: int
+    task: str
+    attempt: int
+    condition: str
+    go_ns: int
+    goal: tuple[float, float, float]
+    start: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True)
+class TrialEnd:
+    """The end of an attempt: `completed`, or `aborted` with the reason."""
+
+    set_index: int
+    task_index: int
+    attempt: int
+    status: str
+    ended_ns: int
+    completed_ns: int | None = None
+    confirmed_ns: int | None = None
+    path_length_m: float | None = None
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class TlxRecord:
+    set_index: int
+    ratings: dict[str, int]
+    pairs_shown: list[list[str]]
+    choices: list[str]
+    weights: dict[str, int] | None
+    raw_score: float
+    weighted_score: float | None
+    scoring_version: int
+    source: str
+    t_ns: int
+
+
+@dataclass(frozen=True)
+class SurveyRecord:
+    questionnaire: str
+    answers: tuple[tuple[str, str, int, str, str], ...]  # (item_id, scale, value, anchor_low, anchor_high)
+    source: str
+    t_ns: int
+
+
+@dataclass(frozen=True)
+class SetBegin:
+    set_index: int
+    condition: str
+
+
+@dataclass(frozen=True)
+class SetEnd:
+    set_index: int
+
+
+@dataclass(frozen=True)
+class SessionEnd:
+    status: str  # completed | ended_early
+
+
+Record = (EventRecord | OperatorRecord | ConsentRecord | TrialStart | TrialEnd | TlxRecord | SurveyRecord
+          | SetBegin | SetEnd | SessionEnd)
+
+
+@dataclass(frozen=True)
+class Publish:
+    """Publish a message on the headset stream."""
+
+    type: str
+    payload: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class GatewayCommand:
+    """Send a `gateway_command`; its ack comes back as a `gateway_ack` event with `purpose`."""
+
+    command: str
+    condition: dict[str, Any] | None
+    reason: str
+    purpose: str
+
+
+Action = Publish | GatewayCommand
+
+
+@dataclass(frozen=True)
+class Step:
+    """What one event did: accepted or refused (with why), records to commit, actions to do."""
+
+    accepted: bool
+    reason: str
+    state: str
+    records: tuple[Any, ...] = ()
+    actions: tuple[Any, ...] = ()
+
+
+class Refused(Exception):
+    """Raised inside an action to refuse the event; the context copy is thrown away."""
+
+
+# ------------------------------------------------------------------------------------ table
+
+
+@dataclass(frozen=True)
+class Row:
+    """(state, event) -> target. `target` "=" stays; `state` "*" matches every state but ended."""
+
+    state: str
+    event: str
+    target: str
+    guard: str | None = None
+    actions: tuple[str, ...] = ()
+
+
+TABLE: tuple[Row, ...] = (
+    Row("consent", "consent", "pre_survey", actions=("record_consent",)),
+    Row("pre_survey", "survey_answered", "familiarization_setup", actions=("record_survey",)),
+    Row("familiarization_setup", "gateway_ack", "familiarization", guard="condition_applied"),
+    Row("familiarization_setup", "gateway_ack", "=", guard="condition_refused", actions=("retry_later",)),
+    Row("familiarization_setup", "timer", "=", guard="retry_due", actions=("send_condition",)),
+    Row("familiarization", "end_familiarization", "applying_condition", actions=("first_set",)),
+    Row("familiarization", "timer", "applying_condition", guard="familiarization_over", actions=("first_set",)),
+    Row("applying_condition", "gateway_ack", "support_removal", guard="condition_applied"),
+    Row("applying_condition", "gateway_ack", "=", guard="condition_refused", actions=("retry_later",)),
+    Row("applying_condition", "timer", "=", guard="retry_due", actions=("send_condition",)),
+    Row("support_removal", "confirm_support_removed", "task_pause", guard="participant_ready", actions=("first_task",)),
+    Row("task_pause", "timer", "task_go", guard="pause_over"),
+    Row("task_go", "task_completed", "task_pause", guard="more_tasks", actions=("complete_trial", "next_task")),
+    Row("task_go", "task_completed", "support_return", guard="last_task", actions=("complete_trial",)),
+    Row("task_go", "abort_task", "task_pause", actions=("abort_trial",)),
+    Row("task_go", "pause", "task_pause", actions=("abort_trial", "pause")),
+    Row("task_go", "headset_dropped", "task_pause", actions=("abort_trial", "pause")),
+    Row("task_go", "gateway_stopped", "task_pause", actions=("abort_trial", "pause")),
+    Row("task_go", "restarted", "task_pause", actions=("abort_trial", "pause")),
+    Row("task_go", "end_early", "ended", actions=("abort_trial", "end_early")),
+    Row("task_pause", "headset_dropped", "=", actions=("pause",)),
+    Row("task_pause", "gateway_stopped", "=", actions=("pause",)),
+    Row("task_pause", "restarted", "=", actions=("restart_countdown", "pause")),
+    Row("task_pause", "resume", "=", guard="participant_ready", actions=("resume",)),
+    Row("support_return", "confirm_support_returned", "tlx"),
+    Row("tlx", "tlx_answered", "applying_condition", guard="more_sets", actions=("record_tlx", "next_set")),
+    Row("tlx", "tlx_answered", "post_survey", guard="last_set", actions=("record_tlx",)),
+    Row("post_survey", "survey_answered", "ended", actions=("record_survey", "end_completed")),
+    Row("familiarization_setup", "restarted", "=", actions=("send_condition", "pause")),
+    Row("applying_condition", "restarted", "=", actions=("send_condition", "pause")),
+    Row("*", "restarted", "=", actions=("announce", "pause")),
+    Row("*", "pause", "=", actions=("pause",)),
+    Row("*", "resume", "=", actions=("resume",)),
+    Row("*", "note", "=", actions=("note",)),
+    Row("*", "gateway", "=", actions=("operator_gateway_command",)),
+    Row("*", "gateway_ack", "=", actions=("record_ack",)),
+    Row("*", "end_early", "ended", actions=("end_early",)),
+    Row("*", "headset_connected", "="),
+    Row("*", "headset_dropped", "="),
+    Row("*", "gateway_ready", "="),
+    Row("*", "gateway_stopped", "="),
+    Row("ended", "note", "=", actions=("note",)),
+    Row("ended", "gateway", "=", actions=("operator_gateway_command",)),
+    Row("ended", "gateway_ack", "=", actions=("record_ack",)),
+    Row("ended", "headset_connected", "="),
+    Row("ended", "headset_dropped", "="),
+    Row("ended", "gateway_ready", "="),
+    Row("ended", "gateway_stopped", "="),
+    Row("ended", "restarted", "="),
+)
+
+_GUARD_LABELS = {
+    "condition_applied": "ack ok", "condition_refused": "refused", "retry_due": "retry",
+    "familiarization_over": "limit reached", "participant_ready": "headset + robot ready",
+    "pause_over": "countdown over", "more_tasks": "more tasks", "last_task": "last task",
+    "more_sets": "more sets", "last_set": "last set",
+}
+
+
+def _rows_for(state: str, event: str) -> list[Row]:
+    """Rows for (state, event): the state's own rows first, then the wildcard ones."""
+    own = [r for r in TABLE if r.state == state and r.event == event]
+    if state == "ended":
+        return own
+    return own + [r for r in TABLE if r.state == "*" and r.event == event]
+
+
+def state_diagram() -> str:
+    """docs/session-states.md, drawn from TABLE (a Mermaid state diagram and the table itself)."""
+    lines = [
+        "# Session states",
+        "",
+        "Generated from `experiment_server/session.py` `TABLE` by `state_diagram()`; a test checks",
+        "that this file matches the table. Regenerate with",
+        "`.venv/bin/python -m experiment_server.session > docs/session-states.md`.",
+        "",
+        "Rows with state `*` apply in every state but `ended`; a target `=` stays in the state.",
+        "While the session is paused only `resume`, `note`, `end_early`, `gateway`, answers and",
+        "peer events are taken, and the phase timers are frozen.",
+        "",
+        "```mermaid",
+        "stateDiagram-v2",
+        "    [*] --> consent",
+    ]
+    for r in TABLE:
+        if r.state == "*" or r.target == "=":
+            continue
+        label = r.event + (f" [{_GUARD_LABELS[r.guard]}]" if r.guard else "")
+        lines.append(f"    {r.state} --> {r.target} : {label}")
+    lines += ["    ended --> [*]", "```", "", "| state | event | guard | next | actions |", "|---|---|---|---|---|"]
+    for r in TABLE:
+        lines.append(f"| {r.state} | {r.event} | {r.guard or ''} | {r.target} | {', '.join(r.actions)} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------- engine
+
+
+def _new_context() -> dict[str, Any]:
+    return {
+        "state": "consent",
+        "paused": False,
+        "pause_reason": "",
+        "set_index": None,
+        "task_index": None,
+        "attempts": {},           # "set:task" -> attempts started
+        "trial": None,            # the running attempt
+        "timer": None,            # {"name", "deadline_ns" (None while paused), "remaining_ns"}
+        "retry_deadline_ns": None,
+        "pending": None,          # purpose of the condition command awaited
+        "tlx_weights": None,      # weights from the first set's pairwise comparisons (first_set)
+        "consent_given": False,
+        "completed_trials": 0,
+        "ended_status": None,
+        "headset_connected": False,
+        "gateway_ready": False,
+    }
+
+
+class _Out:
+    def __init__(self) -> None:
+        self.records: list[Any] = []
+        self.actions: list[Any] = []
+
+
+class Engine:
+    """One session's state machine. Construct fresh, or from a `snapshot()` to resume."""
+
+    def __init__(self, study: Study, plan: SessionPlan, *, session_id: str, participant_id: str,
+                 snapshot: Mapping[str, Any] | None = None) -> None:
+        if plan.n_sets != study.sets_per_participant:
+            raise ValueError(f"the plan has {plan.n_sets} sets but the study asks for {study.sets_per_participant}")
+        self.study = study
+        self.plan = plan
+        self.session_id = session_id
+        self.participant_id = participant_id
+        self._ctx: dict[str, Any] = _new_context() if snapshot is None else copy.deepcopy(dict(snapshot))
+        if snapshot is not None:
+            # Peers are unknown until the runner hears from them again.
+            self._ctx["headset_connected"] = False
+            self._ctx["gateway_ready"] = False
+        self._last_cmo: tuple[float, float, float] | None = None
+
+    # -- read side ------------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        return copy.deepcopy(self._ctx)
+
+    @property
+    def state(self) -> str:
+        return self._ctx["state"]
+
+    @property
+    def paused(self) -> bool:
+        return self._ctx["paused"]
+
+    @property
+    def ended(self) -> bool:
+        return self._ctx["state"] == "ended"
+
+    @property
+    def trial(self) -> dict[str, Any] | None:
+        """The running attempt (set_index, task_index, task, attempt, go_ns, goal), if any."""
+        t = self._ctx["trial"]
+        return None if t is None or self._ctx["state"] != "task_go" or self._ctx["paused"] else dict(t)
+
+    @property
+    def set_index(self) -> int | None:
+        return self._ctx["set_index"]
+
+    @property
+    def task_index(self) -> int | None:
+        return self._ctx["task_index"]
+
+    def timer_remaining_ns(self, now_ns: int) -> int | None:
+        t = self._ctx["timer"]
+        if t is None:
+            return None
+        if t["deadline_ns"] is None:
+            return t["remaining_ns"]
+        return max(0, t["deadline_ns"] - now_ns)
+
+    def session_state_payload(self) -> dict[str, Any]:
+        c = self._ctx
+        return {"session_id": self.session_id, "participant_id": self.participant_id, "state": c["state"],
+                "set_index": c["set_index"], "n_sets": self.plan.n_sets, "task_index": c["task_index"],
+                "n_tasks": len(self.plan.sets[0].tasks), "paused": c["paused"]}
+
+    def current_prompt(self) -> dict[str, Any] | None:
+        """The questionnaire the session waits for: {"kind": "survey"|"tlx", ...} or None."""
+        return self._prompt_for(self._ctx)
+
+    def _prompt_for(self, c: Mapping[str, Any]) -> dict[str, Any] | None:
+        if c["state"] in ("pre_survey", "post_survey"):
+            q = self.study.questionnaire("pre" if c["state"] == "pre_survey" else "post")
+            return {"kind": "survey", "questionnaire": q.id, "items": [i.to_payload() for i in q.items]}
+        if c["state"] == "tlx":
+            weighted = self._tlx_weighted(c)
+            return {"kind": "tlx", "set_index": c["set_index"], "weighted": weighted,
+                    "pairs": self._tlx_pairs(c["set_index"]) if weighted else []}
+        return None
+
+    # -- write side -----------------------------------------------------------------------
+
+    def start(self, now_ns: int) -> Step:
+        """The first step of a new session: announce the consent state."""
+        out = _Out()
+        self._announce(self._ctx, now_ns, out)
+        out.actions.append(Publish("session_state", self.session_state_payload()))
+        out.records.append(EventRecord("session_started", self.state, {"n_sets": self.plan.n_sets}))
+        return Step(True, "", self.state, tuple(out.records), tuple(out.actions))
+
+    def tick(self, now_ns: int, cmo: tuple[float, float, float] | None = None) -> list[Step]:
+        """Time passes: fire due timers. `cmo` is the latest CMO (x, y, yaw), kept for trial starts."""
+        if cmo is not None:
+            self._last_cmo = cmo
+        steps = []
+        c = self._ctx
+        if c["retry_deadline_ns"] is not None and now_ns >= c["retry_deadline_ns"]:
+            step = self.handle(Event("timer", {"timer": "retry"}), now_ns)
+            if not step.accepted:  # a deadline no row wants any more: drop it rather than fire forever
+                self._ctx["retry_deadline_ns"] = None
+            steps.append(step)
+        t = self._ctx["timer"]
+        if t is not None and t["deadline_ns"] is not None and now_ns >= t["deadline_ns"]:
+            step = self.handle(Event("timer", {"timer": t["name"]}), now_ns)
+            if not step.accepted:
+                self._ctx["timer"] = None
+            steps.append(step)
+        return steps
+
+    def handle(self, event: Event, now_ns: int) -> Step:
+        """Apply one event; on refusal nothing changes (but a refused operator action is journaled)."""
+        before = self._ctx
+        ctx = copy.deepcopy(before)
+        out = _Out()
+        try:
+            self._apply(ctx, event, now_ns, out)
+        except Refused as exc:
+            reason = str(exc)
+            records: tuple[Any, ...] = ()
+            if event.is_operator:
+                records = (OperatorRecord(event.name, _jsonable(event.args), False, reason),)
+            return Step(False, reason, before["state"], records, ())
+        if event.is_operator:
+            out.records.insert(0, OperatorRecord(event.name, _jsonable(event.args), True, ""))
+        if _visible(before) != _visible(ctx):
+            self._ctx = ctx
+            out.actions.append(Publish("session_state", self.session_state_payload()))
+        self._ctx = ctx
+        return Step(True, "", ctx["state"], tuple(out.records), tuple(out.actions))
+
+    # -- the machine ----------------------------------------------------------------------
+
+    def _apply(self, ctx: dict[str, Any], event: Event, now_ns: int, out: _Out) -> None:
+        state = ctx["state"]
+        rows = _rows_for(state, event.name)
+        if not rows:
+            if state == "ended":
+                raise Refused(f"the session has ended; {event.name!r} is not possible")
+            raise Refused(f"{event.name!r} is not possible in state {state!r}")
+        if ctx["paused"] and event.is_operator and event.name not in ACTIONS_WHILE_PAUSED:
+            raise Refused(f"the session is paused ({ctx['pause_reason']}); resume first")
+        why_not = ""
+        for row in rows:
+            if row.guard is not None:
+                ok, why = getattr(self, f"_g_{row.guard}")(ctx, event)
+                if not ok:
+                    why_not = why_not or why
+                    continue
+            self._observe(ctx, event, now_ns, out)
+            for name in row.actions:
+                getattr(self, f"_a_{name}")(ctx, event, now_ns, out)
+            if row.target != "=":
+                self._enter(ctx, row.target, now_ns, out)
+            return
+        raise Refused(why_not or f"{event.name!r} is not possible now")
+
+    def _observe(self, ctx: dict[str, Any], event: Event, now_ns: int, out: _Out) -> None:
+        """Peer health is tracked whatever the state; every peer event is journaled."""
+        name = event.name
+        if name == "headset_connected":
+            ctx["headset_connected"] = True
+        elif name == "headset_dropped":
+            ctx["headset_connected"] = False
+        elif name == "gateway_ready":
+            ctx["gateway_ready"] = True
+        elif name == "gateway_stopped":
+            ctx["gateway_ready"] = False
+        else:
+            return
+        out.records.append(EventRecord(name, ctx["state"], _jsonable(event.args)))
+
+    def _enter(self, ctx: dict[str, Any], target: str, now_ns: int, out: _Out) -> None:
+        source = ctx["state"]
+        ctx["state"] = target
+        out.records.append(EventRecord("state_changed", target, {"from": source, "to": target}))
+        if target == "familiarization_setup":
+            ctx["pending"] = "condition:familiarization"
+            self._a_send_condition(ctx, None, now_ns, out)
+        elif target == "familiarization":
+            self._start_timer(ctx, "familiarization", self.study.familiarization_s, now_ns)
+        elif target == "applying_condition":
+            s = self.plan.sets[ctx["set_index"]]
+            ctx["task_index"] = None
+            out.records.append(SetBegin(s.set_index, s.condition))
+            ctx["pending"] = f"condition:set:{s.set_index}"
+            self._a_send_condition(ctx, None, now_ns, out)
+        elif target == "task_pause":
+            self._start_timer(ctx, "pause", self.study.pause_s, now_ns)
+        elif target == "task_go":
+            self._start_trial(ctx, now_ns, out)
+        elif target == "support_return":
+            out.records.append(SetEnd(ctx["set_index"]))
+        elif target == "ended":
+            ctx["timer"] = None
+            ctx["retry_deadline_ns"] = None
+            ctx["pending"] = None
+            ctx["paused"] = False
+            ctx["pause_reason"] = ""
+        if target not in ("familiarization_setup", "applying_condition"):
+            ctx["pending"] = None  # the awaited condition ack (if any) came
+            ctx["retry_deadline_ns"] = None
+        if source == "familiarization" and target != "familiarization":
+            ctx["timer"] = None
+        self._announce(ctx, now_ns, out)
+
+    def _announce(self, ctx: dict[str, Any], now_ns: int, out: _Out) -> None:
+        """What the headset shows in the current state (published on entry and after a restart)."""
+        state = ctx["state"]
+        say = lambda text: out.actions.append(Publish("ui_prompt", _prompt("instruction", text)))  # noqa: E731
+        if state == "consent":
+            say("Welcome. Please wait while the researcher goes over the consent form.")
+        elif state in ("pre_survey", "post_survey"):
+            qid = "pre" if state == "pre_survey" else "post"
+            q = self.study.questionnaire(qid)
+            out.actions.append(Publish("survey_prompt", {"prompt_id": f"{qid}-survey", "questionnaire": qid,
+                                                         "items": [i.to_payload() for i in q.items]}))
+            say(f"Please answer the {q.title.lower()}.")
+        elif state == "familiarization_setup":
+            say("Please wait: the robot is being set up.")
+        elif state == "familiarization":
+            minutes = self.study.familiarization_limit_s / 60.0
+            say(f"Familiarization: move the object around with the robot (up to {minutes:g} minutes).")
+        elif state == "applying_condition":
+            out.actions.append(Publish("task_goal", _goal_payload(None, None, ctx)))
+            say("Please wait: the robot is being set up for the next set.")
+        elif state == "support_removal":
+            say("Please grasp the handles. The support will be removed.")
+        elif state == "task_pause" and ctx["paused"]:
+            say("Paused. Please wait.")
+        elif state == "task_pause":
+            out.actions.append(Publish("ui_prompt", _prompt("pause", "Next task in",
+                                                            countdown_s=self.timer_seconds(ctx, now_ns))))
+        elif state == "task_go":
+            t = ctx["trial"]
+            out.actions.append(Publish("task_goal", _goal_payload(
+                pose_in_frame(t["goal"][0], t["goal"][1], self.study.goal_z_m, yaw=t["goal"][2], t_ns=now_ns),
+                t, ctx)))
+            out.actions.append(Publish("ui_prompt", _prompt("go", "Go", timer_s=0.0)))
+        elif state == "support_return":
+            out.actions.append(Publish("task_goal", _goal_payload(None, None, ctx)))
+            say("Set complete. Please hold still while the support is put back.")
+        elif state == "tlx":
+            p = self._prompt_for(ctx)
+            assert p is not None
+            out.actions.append(Publish("tlx_prompt", {
+                "prompt_id": f"tlx-{ctx['set_index']}", "set_index": ctx["set_index"],
+                "subscales": [{"id": s, "label": tlx_scoring.LABELS[s], "question": TLX_QUESTIONS[s],
+                               "anchor_low": tlx_scoring.ANCHORS[s][0], "anchor_high": tlx_scoring.ANCHORS[s][1]}
+                              for s in tlx_scoring.SUBSCALES],
+                "weighted": p["weighted"], "pairs": p["pairs"]}))
+            say("Please take off the headset and rate the workload of the set you just finished.")
+        elif state == "ended":
+            out.actions.append(Publish("task_goal", _goal_payload(None, None, ctx)))
+            say("The session has ended. Thank you for taking part!")
+
+    def timer_seconds(self, ctx: dict[str, Any], now_ns: int) -> float | None:
+        t = ctx["timer"]
+        if t is None:
+            return None
+        left = t["remaining_ns"] if t["deadline_ns"] is None else max(0, t["deadline_ns"] - now_ns)
+        return left / 1e9
+
+    def _start_timer(self, ctx: dict[str, Any], name: str, seconds: float, now_ns: int) -> None:
+        ns = int(round(seconds * 1e9))
+        if ctx["paused"]:
+            ctx["timer"] = {"name": name, "deadline_ns": None, "remaining_ns": ns}
+        else:
+            ctx["timer"] = {"name": name, "deadline_ns": now_ns + ns, "remaining_ns": ns}
+
+    def _start_trial(self, ctx: dict[str, Any], now_ns: int, out: _Out) -> None:
+        s = self.plan.sets[ctx["set_index"]]
+        task = s.tasks[ctx["task_index"]]
+        key = f"{s.set_index}:{task.task_index}"
+        attempt = ctx["attempts"].get(key, 0) + 1
+        ctx["attempts"][key] = attempt
+        ctx["timer"] = None
+        goal = (task.goal.x, task.goal.y, task.goal.yaw)
+        ctx["trial"] = {"set_index": s.set_index, "task_index": task.task_index, "task": task.task,
+                        "attempt": attempt, "go_ns": now_ns, "goal": list(goal)}
+        out.records.append(TrialStart(s.set_index, task.task_index, task.task, attempt, s.condition, now_ns, goal,
+                                      self._last_cmo))
+
+    def _tlx_weighted(self, ctx: dict[str, Any]) -> bool:
+        w = self.study.tlx_weighting
+        return w == "every_set" or (w == "first_set" and ctx["tlx_weights"] is None)
+
+    def _tlx_pairs(self, set_index: int) -> list[list[str]]:
+        """The 15 pairs in a shuffled order with shuffled sides, reproducible from the plan seed."""
+        rng = random.Random(f"tlx:{self.plan.participant_plan.seed}:{set_index}")
+        pairs = [list(p) for p in tlx_scoring.PAIRS]
+        rng.shuffle(pairs)
+        for p in pairs:
+            if rng.random() < 0.5:
+                p.reverse()
+        return pairs
+
+    # -- guards: (ok, why not) ------------------------------------------------------------
+
+    def _g_condition_applied(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        return (e.args.get("purpose") == ctx["pending"] and bool(e.args.get("ok")), "not the awaited ack")
+
+    def _g_condition_refused(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        return (e.args.get("purpose") == ctx["pending"] and not e.args.get("ok"), "not the awaited ack")
+
+    def _g_retry_due(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        return (e.args.get("timer") == "retry" and ctx["pending"] is not None, "no retry due")
+
+    def _g_familiarization_over(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        return (e.args.get("timer") == "familiarization", "not the familiarization timer")
+
+    def _g_pause_over(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        return (e.args.get("timer") == "pause", "not the pause timer")
+
+    def _g_participant_ready(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        if not ctx["gateway_ready"]:
+            return False, "the robot is not ready (gateway not armed or not answering); arm it first"
+        if not ctx["headset_connected"]:
+            return False, "the headset is not connected"
+        return True, ""
+
+    def _g_more_tasks(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        self._check_completion(ctx, e)
+        return (ctx["task_index"] + 1 < len(self.plan.sets[ctx["set_index"]].tasks), "")
+
+    def _g_last_task(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        self._check_completion(ctx, e)
+        return (ctx["task_index"] + 1 == len(self.plan.sets[ctx["set_index"]].tasks), "")
+
+    def _g_more_sets(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        return (ctx["set_index"] + 1 < self.plan.n_sets, "")
+
+    def _g_last_set(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        return (ctx["set_index"] + 1 == self.plan.n_sets, "")
+
+    def _check_completion(self, ctx: dict[str, Any], e: Event) -> None:
+        t = ctx["trial"]
+        if t is None or ctx["paused"]:
+            raise Refused("no task is running")
+        got = (e.args.get("set_index"), e.args.get("task_index"), e.args.get("attempt"))
+        if got != (t["set_index"], t["task_index"], t["attempt"]):
+            raise Refused(f"completion of attempt {got} does not match the running attempt "
+                          f"{(t['set_index'], t['task_index'], t['attempt'])}")
+        entered = e.args.get("entered_ns")
+        if not isinstance(entered, int) or entered <= t["go_ns"]:
+            raise Refused("a completion must be after go")
+
+    # -- actions --------------------------------------------------------------------------
+
+    def _a_record_consent(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["consent_given"] = True
+        out.records.append(ConsentRecord(self.study.consent_form_version, now_ns))
+
+    def _a_record_survey(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        qid = "pre" if ctx["state"] == "pre_survey" else "post"
+        if e.args.get("questionnaire", qid) != qid:
+            raise Refused(f"the session waits for the {qid!r} questionnaire, not {e.args.get('questionnaire')!r}")
+        q = self.study.questionnaire(qid)
+        answers = e.args.get("answers")
+        if not isinstance(answers, Mapping):
+            raise Refused("answers must map item ids to scale points")
+        unknown = sorted(set(answers) - {i.id for i in q.items})
+        if unknown:
+            raise Refused(f"unknown item(s) {unknown} in the {qid!r} questionnaire")
+        missing = [i.id for i in q.items if i.id not in answers]
+        if missing:
+            raise Refused(f"missing answer(s) for {missing}")
+        rows = []
+        for item in q.items:
+            v = answers[item.id]
+            lo, hi = item.range
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise Refused(f"item {item.id!r}: {v!r} is not a point of {item.scale} ({lo}..{hi})")
+            rows.append((item.id, item.scale, v, item.anchor_low, item.anchor_high))
+        out.records.append(SurveyRecord(qid, tuple(rows), str(e.args.get("source", "headset")), now_ns))
+
+    def _a_record_tlx(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        set_index = ctx["set_index"]
+        if e.args.get("set_index", set_index) != set_index:
+            raise Refused(f"the session waits for the TLX of set {set_index}, not set {e.args.get('set_index')}")
+        try:
+            ratings = tlx_scoring.validate_ratings(dict(e.args.get("ratings") or {}))
+        except tlx_scoring.TlxError as exc:
+            raise Refused(str(exc)) from None
+        weighted = self._tlx_weighted(ctx)
+        choices = list(e.args.get("pairwise_choices") or [])
+        pairs = self._tlx_pairs(set_index) if weighted else []
+        weights = ctx["tlx_weights"]
+        if weighted:
+            if len(choices) != len(pairs):
+                raise Refused(f"{len(choices)} pairwise choice(s) given; this TLX asks all {len(pairs)} pairs")
+            try:
+                weights = tlx_scoring.weights_from_choices((a, b, pick) for (a, b), pick in zip(pairs, choices))
+            except tlx_scoring.TlxError as exc:
+                raise Refused(str(exc)) from None
+            if self.study.tlx_weighting == "first_set":
+                ctx["tlx_weights"] = weights
+        elif choices:
+            raise Refused("this TLX asks no pairwise comparisons")
+        score = tlx_scoring.score(ratings, weights)
+        out.records.append(TlxRecord(set_index, ratings, pairs, choices, None if weights is None else dict(weights),
+                                     score.raw, score.weighted, score.version,
+                                     str(e.args.get("source", "headset")), now_ns))
+
+    def _a_retry_later(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["retry_deadline_ns"] = now_ns + int(self.study.retry_s * 1e9)
+        out.records.append(EventRecord("condition_refused", ctx["state"],
+                                       {"purpose": ctx["pending"], "reason": str(e.args.get("reason", ""))}))
+
+    def _a_send_condition(self, ctx: dict[str, Any], e: Event | None, now_ns: int, out: _Out) -> None:
+        if ctx["state"] == "familiarization_setup" or ctx["pending"] == "condition:familiarization":
+            name, why = self.study.familiarization_condition, "familiarization"
+        else:
+            name, why = self.plan.sets[ctx["set_index"]].condition, f"set {ctx['set_index']}"
+        ctx["retry_deadline_ns"] = now_ns + int(self.study.retry_s * 1e9)  # also the ack timeout
+        out.actions.append(GatewayCommand("set_condition", self.study.condition(name).to_payload(), why,
+                                          ctx["pending"]))
+
+    def _a_first_set(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["set_index"] = 0
+
+    def _a_next_set(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["set_index"] += 1
+
+    def _a_first_task(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["task_index"] = 0
+
+    def _a_next_task(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["task_index"] += 1
+
+    def _a_complete_trial(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        t = ctx["trial"]
+        confirmed = e.args.get("confirmed_ns")
+        path = e.args.get("path_length_m")
+        out.records.append(TrialEnd(t["set_index"], t["task_index"], t["attempt"], "completed", now_ns,
+                                    completed_ns=int(e.args["entered_ns"]),
+                                    confirmed_ns=int(confirmed) if isinstance(confirmed, int) else None,
+                                    path_length_m=float(path) if isinstance(path, (int, float)) else None))
+        ctx["trial"] = None
+        ctx["completed_trials"] += 1
+
+    def _a_abort_trial(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        t = ctx["trial"]
+        reasons = {"abort_task": "operator_abort", "pause": "paused", "headset_dropped": "headset_dropped",
+                   "gateway_stopped": "robot_stopped", "restarted": "server_restart", "end_early": "session_ended_early"}
+        reason = reasons[e.name]
+        if e.name == "abort_task" and e.args.get("reason"):
+            reason = f"operator_abort: {e.args['reason']}"
+        out.records.append(TrialEnd(t["set_index"], t["task_index"], t["attempt"], "aborted", now_ns, reason=reason))
+        ctx["trial"] = None
+
+    def _a_restart_countdown(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        self._start_timer(ctx, "pause", self.study.pause_s, now_ns)
+
+    def _a_pause(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        if ctx["paused"]:
+            if e.name == "pause":
+                raise Refused("the session is already paused")
+            if e.name != "restarted":
+                return
+        reasons = {"pause": "paused by the operator", "headset_dropped": "the headset dropped",
+                   "gateway_stopped": "the robot stopped", "restarted": "the server restarted; check the "
+                   "headset and the robot, then resume"}
+        ctx["paused"] = True
+        ctx["pause_reason"] = reasons[e.name] + (f": {e.args['reason']}" if e.args.get("reason") else "")
+        t = ctx["timer"]
+        if t is not None and t["deadline_ns"] is not None:
+            t["remaining_ns"] = max(0, t["deadline_ns"] - now_ns)
+            t["deadline_ns"] = None
+        out.records.append(EventRecord("paused", ctx["state"], {"reason": ctx["pause_reason"]}))
+        out.actions.append(Publish("ui_prompt", _prompt("instruction", "Paused. Please wait.")))
+
+    def _a_resume(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        if not ctx["paused"]:
+            raise Refused("the session is not paused")
+        ctx["paused"] = False
+        ctx["pause_reason"] = ""
+        t = ctx["timer"]
+        if t is not None and t["deadline_ns"] is None:
+            t["deadline_ns"] = now_ns + t["remaining_ns"]
+        out.records.append(EventRecord("resumed", ctx["state"], {}))
+        self._announce(ctx, now_ns, out)
+
+    def _a_note(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        text = e.args.get("text")
+        if not isinstance(text, str) or not text.strip():
+            raise Refused("a note needs some text")
+        if len(text) > 1000:
+            raise Refused("a note is at most 1000 characters")
+
+    def _a_operator_gateway_command(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        cmd = e.args.get("command")
+        if cmd not in GATEWAY_OPERATOR_COMMANDS:
+            raise Refused(f"unknown gateway command {cmd!r} (one of: {', '.join(GATEWAY_OPERATOR_COMMANDS)})")
+        out.actions.append(GatewayCommand(cmd, None, "operator", f"operator:{cmd}"))
+
+    def _a_record_ack(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        out.records.append(EventRecord("gateway_ack", ctx["state"], _jsonable(e.args)))
+
+    def _a_announce(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        self._announce(ctx, now_ns, out)
+
+    def _a_end_early(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["ended_status"] = "ended_early"
+        out.records.append(SessionEnd("ended_early"))
+
+    def _a_end_completed(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["ended_status"] = "completed"
+        out.records.append(SessionEnd("completed"))
+
+
+def _visible(ctx: Mapping[str, Any]) -> tuple[Any, ...]:
+    return (ctx["state"], ctx["paused"], ctx["set_index"], ctx["task_index"])
+
+
+def _prompt(kind: str, text: str, *, timer_s: float | None = None, countdown_s: float | None = None) -> dict[str, Any]:
+    return {"kind": kind, "text": text, "timer_s": timer_s, "countdown_s": countdown_s}
+
+
+def _goal_payload(goal: dict[str, Any] | None, trial: Mapping[str, Any] | None, ctx: Mapping[str, Any]) -> dict[str, Any]:
+    return {"goal": goal, "task": None if trial is None else trial["task"],
+            "set_index": ctx["set_index"] if trial is None else trial["set_index"],
+            "task_index": None if trial is None else trial["task_index"],
+            "attempt": 0 if trial is None else trial["attempt"]}
+
+
+def _jsonable(value: Any) -> Any:
+    """Event args as plain JSON (tuples to lists, mappings to dicts, non-finite floats to None)."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if value is None or isinstance(value, (str, int, float, bool)):
+        return value
+    return str(value)
+
+
+def record_as_dict(record: Any) -> dict[str, Any]:
+    """A record as a JSON-ready dict with its kind (for the journal and the recorder)."""
+    return {"kind": type(record).__name__, **_jsonable(asdict(record))}
+
+
+if __name__ == "__main__":
+    print(state_diagram(), end="")
