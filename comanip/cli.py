@@ -16,6 +16,8 @@ import sys
 # name -> (module, one-line help). Keep sorted by the order a lab meets them.
 COMMANDS: dict[str, tuple[str, str]] = {
     "tasksets": ("task_sets.cli", "enumerate, count, rank, sample and plan the valid task sets"),
+    "keys": ("protocols.keys_cli", "write a CURVE key pair for the server or a headset"),
+    "headset-sim": ("unity_bridge.headset_sim", "a simulated headset that connects exactly as the Unity app does"),
     "replay": ("experiment_server.recording.replay_cli", "rebuild a session's rerun recording from its MCAP and open or write it"),
     "recover": ("experiment_server.recording.recover_cli", "salvage an MCAP file whose writer was killed"),
     "analyze": ("analysis.cli", "compute the paper's metrics, tables and figures from recorded sessions"),

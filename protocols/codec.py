@@ -150,19 +150,28 @@ class Inbox:
         self.expected = expected
         self.rejected: Counter[str] = Counter()
         self.accepted = 0
+        self.last_error: ProtocolError | None = None
+        """Why the latest rejected frame was rejected (a link may answer some, e.g. a hello of another version)."""
         self._log = logger
 
     def accept(self, data: bytes, peer: str = "?") -> Message | None:
+        self.last_error = None
         try:
             msg = decode(data, max_bytes=self.max_bytes, versions=self.versions)
             if self.expected is not None and msg.type not in self.expected:
                 raise UnexpectedType(f"type {msg.type!r} is not expected on link {self.link}")
         except ProtocolError as exc:
+            self.last_error = exc
             self.rejected[exc.reason] += 1
             self._log.warning("%s: rejected message from %s (%s): %s", self.link, peer, exc.reason, exc)
             return None
         self.accepted += 1
         return msg
+
+    def reject(self, reason: str, detail: str, peer: str = "?") -> None:
+        """Count and log a frame the link refused before decoding (e.g. wrong frame count)."""
+        self.rejected[reason] += 1
+        self._log.warning("%s: rejected message from %s (%s): %s", self.link, peer, reason, detail)
 
     @property
     def rejected_total(self) -> int:
