@@ -243,6 +243,8 @@ def load_spec_from_mapping(mapping: Any, source: str = "<mapping>", path_prefix:
     ``end_at_start`` (bool, default false) and ``name`` (string).
     """
     try:
+        if mapping is None:
+            raise SpecError("<TaskSpec>", "", "is empty; expected a mapping with tasks and workspace")
         if not isinstance(mapping, Mapping):
             raise SpecError("<TaskSpec>", "", f"must be a mapping with tasks and workspace, got {type(mapping).__name__}")
         _keys(mapping, {"name", "tasks", "workspace", "end_at_start"}, {"tasks", "workspace"}, "", "<TaskSpec>")
