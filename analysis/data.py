@@ -484,8 +484,12 @@ def find_sessions(paths: Iterable[str | Path]) -> tuple[list[Path], list[str]]:
     return unique, notes
 
 
-def load_session(path: str | Path) -> SessionData:
-    """Read one session folder; trajectories are attached to the completed trials."""
+def load_session(path: str | Path, wants_poses: Callable[[TrialRecord], bool] | None = None) -> SessionData:
+    """Read one session folder; trajectories are attached to the completed trials `wants_poses` picks (all by default).
+
+    Only the poses around those trials are decoded, so analysing the sets marked for the
+    analysis does not pay for the others.
+    """
     root = Path(path)
     problems: list[str] = []
     trials = _read_table(root / TRIALS_CSV, TRIALS_CSV, TRIAL_COLUMNS, parse_trial_row, problems)
@@ -497,14 +501,15 @@ def load_session(path: str | Path) -> SessionData:
         _check_stored_scores(rec, problems)
 
     pose_count = 0
-    done = [tr for tr in trials if tr.status == "completed"]
+    done = [tr for tr in trials if tr.status == "completed" and (wants_poses is None or wants_poses(tr))]
     if done:
         mcap_path = root / SESSION_MCAP
         if mcap_path.exists():
             windows = [(tr.go_ns - POSE_MARGIN_NS, tr.completed_ns + POSE_MARGIN_NS) for tr in done]
             poses = read_cmo_poses(mcap_path, windows, problems)
             pose_count = len(poses)
-            trials = [_attach(tr, poses) for tr in trials]
+            wanted = {id(tr) for tr in done}
+            trials = [_attach(tr, poses) if id(tr) in wanted else tr for tr in trials]
         else:
             problems.append(f"{SESSION_MCAP}: missing, so no path lengths or velocities (completion times kept)")
 

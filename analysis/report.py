@@ -331,8 +331,9 @@ def analyze(paths: Iterable[str | Path], out_dir: str | Path, options: AnalysisO
     """Find, read and reduce the sessions, then write every table, figure and the report."""
     dirs, notes = find_sessions(paths)
     c = Collected(problems=list(notes))
+    wants = None if options.all_sets else (lambda tr: tr.counts_for_analysis)
     for d in dirs:
-        collect(load_session(d), options, c)
+        collect(load_session(d, wants), options, c)
     if c.sessions_used == 0:
         raise AnalysisError("nothing could be analysed:\n  " + "\n  ".join(c.problems or ["no session folders given"]))
     _check_compare(c, options)

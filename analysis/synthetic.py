@@ -6,8 +6,8 @@ diagonal tasks, the x-then-y decomposition the paper describes), stops near the 
 for the completion rule, and rests during the 5 s pause. Poses are sampled at `rate_hz` with
 a little timing jitter, a few dropped samples and tracker noise, and written as JSON
 envelopes on /cmo_pose into a zstd-chunked MCAP, the layout docs/analysis.md specifies.
-Poses are recorded from the first go of a set to the end of its last pause; the breaks
-between sets (support replaced, TLX) have none, which keeps the files small.
+Poses are recorded from 2 s before the first go of a set to the end of its last pause; the
+breaks between sets (support replaced, TLX) have none, which keeps the files small.
 
 Three conditions: "B" (the paper's consistent parameters, the sets that count for the
 analysis), "A" (slower) and "C" (faster), so that comparisons have something to find.
@@ -35,6 +35,7 @@ NS = 1_000_000_000
 PAUSE_S = 5.0
 DWELL_S = 0.5
 SET_BREAK_S = 90.0
+PREROLL_S = 2.0
 CMO_HEIGHT_M = 0.9
 
 # condition -> (time factor, counts for the analysis)
@@ -148,9 +149,12 @@ class _SessionWriter:
 
 
 def _move(
-    sw: _SessionWriter, task: str, goal: tuple[float, float], factor: float, abort: bool
+    sw: _SessionWriter, task: str, goal: tuple[float, float], factor: float, abort: bool, preroll_s: float
 ) -> tuple[int, int, float, float]:
-    """One attempt from the current pose: returns (go_ns, end_ns, end x, end y); end is completion or abort."""
+    """One attempt from the current pose: returns (go_ns, end_ns, end x, end y); end is completion or abort.
+
+    Poses start preroll_s before go (the CMO at rest), so the first task of a set has samples before its go.
+    """
     st, rng = sw.study, sw.rng
     dt = 1.0 / st.rate_hz
     x0, y0 = sw.x, sw.y
@@ -159,7 +163,7 @@ def _move(
     move = MOVE_S[_kind(task)] * factor * float(rng.lognormal(0.0, 0.25))
     total = react + move + DWELL_S
     end = react + move * rng.uniform(0.3, 0.7) if abort else total
-    t = np.arange(0.0, end + PAUSE_S, dt)
+    t = np.arange(-preroll_s, end + PAUSE_S, dt)
     tau = np.clip((t - react) / move, 0.0, 1.0)
     dx, dy = gx - x0, gy - y0
     if _kind(task) == "xy" and rng.random() < 0.3:
@@ -236,7 +240,8 @@ def write_session(root: Path, study: SyntheticStudy, index: int) -> Path:
                 attempt = 1
                 while True:
                     abort = bool(rng.random() < study.abort_probability)
-                    go, end, _, _ = _move(sw, task, goal, factor * skill, abort)
+                    first = not trials or trials[-1]["set_index"] != set_index
+                    go, end, _, _ = _move(sw, task, goal, factor * skill, abort, PREROLL_S if first else 0.0)
                     sw.event(go, "trial_started", {"set_index": set_index, "task": task, "attempt": attempt})
                     sw.event(end, "trial_aborted" if abort else "trial_completed", {"set_index": set_index, "attempt": attempt})
                     trials.append({
