@@ -1,0 +1,186 @@
+"""The data directory and its session folders; making and reopening a session.
+
+Layout (documented in docs/running-a-study.md)::
+
+    DATA/study.db                      the study database (db.py), the record of truth
+    DATA/sessions/<session_id>/
+        plan.json                      the saved plan (also in the database)
+        manifest.json                  provenance (written by the recorder)
+        session.mcap, session.rrd      every message (written by the recorder)
+        tables/*.csv                   tidy tables, written when the session ends (export.py)
+        .lock                          held (flock) by the server running the session
+
+A session is made once (`create_session`): its plan is drawn from the study seed and the
+participant and saved, with the study file's text, before anything runs. Reopening it
+(`open_session`) reads both back; nothing is drawn again.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+from experiment_server.db import DB_NAME, DbError, SessionRow, StudyDb
+from experiment_server.plan import SessionPlan, make_plan
+from experiment_server.session import Engine
+from experiment_server.study import Study, StudyError, load_study_text
+
+__all__ = ["OpenSession", "SessionError", "SessionLock", "create_session", "db_path", "open_session",
+           "session_dir", "utc_now", "write_json_atomic"]
+
+
+class SessionError(RuntimeError):
+    """A session that cannot be made or reopened as asked."""
+
+
+def db_path(data_dir: Path) -> Path:
+    return Path(data_dir) / DB_NAME
+
+
+def session_dir(data_dir: Path, session_id: str) -> Path:
+    return Path(data_dir) / "sessions" / session_id
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def write_json_atomic(path: Path, obj: object) -> None:
+    """temp file in the same folder -> fsync -> rename -> fsync the folder."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(obj, f, indent=2, sort_keys=True)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class SessionLock:
+    """An advisory lock on a session folder, held by the one server running it. The kernel
+    drops it when that process dies (even by SIGKILL), so a crashed session can be resumed."""
+
+    NAME = ".lock"
+
+    def __init__(self, folder: Path) -> None:
+        self.path = Path(folder) / self.NAME
+        self._fd: int | None = None
+
+    def acquire(self) -> bool:
+        if not self.path.parent.exists():
+            return True  # nothing on disk to protect
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            return False
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self._fd = fd
+        return True
+
+    def holder(self) -> str:
+        try:
+            return self.path.read_text().strip() or "?"
+        except OSError:
+            return "?"
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+@dataclass
+class OpenSession:
+    """Everything a runner needs about one session, read back from the database."""
+
+    row: SessionRow
+    study: Study
+    plan: SessionPlan
+    folder: Path
+
+    @property
+    def session_id(self) -> str:
+        return self.row.session_id
+
+    @property
+    def participant_id(self) -> str:
+        return self.row.participant_id
+
+    def engine(self) -> Engine:
+        snapshot = None if self.row.steps == 0 else self.row.snapshot
+        return Engine(self.study, self.plan, session_id=self.session_id, participant_id=self.participant_id,
+                      snapshot=snapshot)
+
+
+def create_session(db: StudyDb, data_dir: Path, study: Study, participant_id: str) -> OpenSession:
+    """Make a session: draw and save the plan (and the study text) before the first trial."""
+    db.bind_study(study.name)
+    p = db.participant(participant_id)
+    if p is None:
+        raise SessionError(f"no participant {participant_id}; make one with `comanip participant new`")
+    plan = make_plan(study, participant_id, int(p["enrolment_index"]), db.used_ranks())
+    date = time.strftime("%Y%m%d", time.gmtime())
+    session_id = db.new_session_id(date)
+    engine = Engine(study, plan, session_id=session_id, participant_id=participant_id)
+    utc = utc_now()
+    db.create_session(session_id=session_id, participant_id=participant_id, study_name=study.name,
+                      study_version=study.version, study_file=study.source, study_sha256=study.digest,
+                      study_text=study.text, time_scale=study.time_scale, plan=plan.to_dict(),
+                      plan_seed=str(plan.participant_plan.seed), snapshot=engine.snapshot(), utc=utc)
+    folder = session_dir(data_dir, session_id)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(folder / "plan.json", plan.to_dict())
+    return OpenSession(db.session(session_id), study, plan, folder)  # type: ignore[arg-type]
+
+
+def open_session(db: StudyDb, data_dir: Path, session_id: str, *, study: Study | None = None,
+                 time_scale: float | None = None) -> OpenSession:
+    """Reopen a session from the database; the study is the copy stored with it.
+
+    A study file given again must be the same file (same SHA-256); a time scale given again must
+    be the same one, so a resumed session runs exactly as it began.
+    """
+    row = db.session(session_id)
+    if row is None:
+        raise SessionError(f"no session {session_id} in {db.path}")
+    if study is not None and study.digest != row.study_sha256:
+        raise SessionError(f"{study.source} is not the study file session {session_id} began with "
+                           f"(SHA-256 {study.digest[:12]}... vs {row.study_sha256[:12]}...); leave --study out to "
+                           "resume with the copy stored in the database")
+    if time_scale is not None and abs(time_scale - row.time_scale) > 1e-12:
+        raise SessionError(f"session {session_id} runs at time scale {row.time_scale:g}, not {time_scale:g}")
+    try:
+        stored = load_study_text(row.study_text, f"<study stored with {session_id}>").scaled(row.time_scale)
+    except StudyError as exc:
+        raise SessionError(f"the study stored with {session_id} no longer loads: {exc}") from None
+    try:
+        plan = SessionPlan.from_dict(row.plan)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SessionError(f"the plan stored with {session_id} is unreadable: {exc!r}") from None
+    folder = session_dir(data_dir, session_id)
+    folder.mkdir(parents=True, exist_ok=True)
+    if not (folder / "plan.json").exists():
+        write_json_atomic(folder / "plan.json", row.plan)
+    return OpenSession(row, stored, plan, folder)
+
+
+def open_db(data_dir: Path, *, create: bool = True) -> StudyDb:
+    try:
+        return StudyDb(db_path(data_dir), create=create)
+    except DbError as exc:
+        raise SessionError(str(exc)) from None
