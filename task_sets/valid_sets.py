@@ -204,31 +204,48 @@ def unrank(spec: TaskSpec, r: int) -> TaskSet:
     return tuple(chosen)
 
 
+# Subtrees with at most this many valid completions are listed in one go, sharing the
+# suffix lists of masks reached by several prefixes; bigger ones are walked lazily. Memory per
+# materialised subtree is at most about this many tuples times the vocabulary size.
+_MATERIALISE = 1 << 14
+
+
 def enumerate_valid_sets(spec: TaskSpec) -> Iterator[TaskSet]:
-    """Every valid set, lazily, in rank order (only branches that can finish are entered)."""
+    """Every valid set, lazily, in rank order.
+
+    Only branches that can finish are entered. What can follow a prefix depends only on its
+    mask, so below a small enough subtree the completions of each mask are built once and
+    reused by every prefix that reaches that mask.
+    """
     table = _table(spec)
     completions = table.completions
     names = table.names
     n = len(names)
-    if completions[0] == 0:
-        return
-    prefix: list[int] = []
-    # One iterator of candidate next tasks per depth; depth-first walk in index order.
-    stack: list[Iterator[int]] = [iter(range(n))]
-    mask = 0
-    while stack:
-        for k in stack[-1]:
-            nxt = mask | 1 << k
-            if not mask >> k & 1 and completions[nxt]:
-                prefix.append(k)
-                mask = nxt
-                if len(prefix) == n:
-                    yield tuple(names[i] for i in prefix)
-                    mask ^= 1 << prefix.pop()
-                    continue
-                stack.append(iter(range(n)))
-                break
-        else:
-            stack.pop()
-            if prefix:
-                mask ^= 1 << prefix.pop()
+    full = (1 << n) - 1
+
+    def children(mask: int) -> list[int]:
+        return [k for k in range(n) if not mask >> k & 1 and completions[mask | 1 << k]]
+
+    def suffixes(mask: int, memo: dict[int, list[TaskSet]]) -> list[TaskSet]:
+        got = memo.get(mask)
+        if got is None:
+            if mask == full:
+                got = [()]
+            else:
+                got = []
+                for k in children(mask):
+                    head = (names[k],)
+                    got.extend([head + tail for tail in suffixes(mask | 1 << k, memo)])
+            memo[mask] = got
+        return got
+
+    def walk(mask: int, prefix: TaskSet) -> Iterator[TaskSet]:
+        if mask == full or completions[mask] <= _MATERIALISE:
+            for tail in suffixes(mask, {}):
+                yield prefix + tail
+            return
+        for k in children(mask):
+            yield from walk(mask | 1 << k, prefix + (names[k],))
+
+    if completions[0]:
+        yield from walk(0, ())

@@ -141,6 +141,24 @@ def test_small_vocabularies_match_brute_force(name):
             rank(s, task_set)
 
 
+@pytest.mark.parametrize("threshold", [0, 3, 50])
+def test_lazy_walk_and_shared_suffixes_agree(monkeypatch, paper, paper_brute, threshold):
+    # Listing switches from a lazy walk to shared suffix lists at a subtree size; every
+    # switch point must give the same list.
+    from task_sets import valid_sets
+
+    monkeypatch.setattr(valid_sets, "_MATERIALISE", threshold)
+    assert list(enumerate_valid_sets(paper)) == paper_brute
+    for s in SMALL_SPECS.values():
+        assert list(enumerate_valid_sets(s)) == brute_force(s)
+
+
+def test_twelve_task_listing_starts_in_rank_order():
+    twelve = load_spec(resources.files("task_sets") / "paper_plus_rotations.yaml")
+    first = list(itertools.islice(enumerate_valid_sets(twelve), 3_000))
+    assert first == [unrank(twelve, r) for r in range(3_000)]
+
+
 def test_small_specs_cover_interesting_cases():
     counts = {name: count_valid_sets(s) for name, s in SMALL_SPECS.items()}
     assert counts["none-valid"] == 0
