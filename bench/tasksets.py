@@ -99,7 +99,7 @@ def main() -> int:
                         timed(lambda: sample_valid_set(paper, next(seeds)), args.draws), unit="us")
     listed = list(enumerate_valid_sets(paper))
     rngs = iter(np.random.default_rng(s) for s in range(10**9))
-    base_draw = summary("baseline: default_rng(seed) + pick from a pre-listed list",
+    base_draw = summary("baseline: default_rng(seed), pick from a list",
                         timed(lambda: listed[next(rngs).integers(len(listed))], args.draws), unit="us")
     print(f"  ratio task_sets / pre-listed pick = {ours_draw / base_draw:.2f}x")
     return 0

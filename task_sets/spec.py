@@ -117,6 +117,12 @@ class TaskSpec:
     def __post_init__(self) -> None:
         object.__setattr__(self, "tasks", tuple(self.tasks))
         _check(self)
+        # Specs key the cached counting tables; hashing Fractions on every lookup would cost
+        # more than a draw, so the hash is computed once (the spec is immutable).
+        object.__setattr__(self, "_hash", hash((self.tasks, self.workspace, self.end_at_start)))
+
+    def __hash__(self) -> int:
+        return self._hash  # type: ignore[attr-defined, no-any-return]
 
     @property
     def task_names(self) -> tuple[str, ...]:
