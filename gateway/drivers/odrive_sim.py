@@ -1,0 +1,446 @@
+"""Simulated ODrive v3 nodes on python-can's virtual bus, speaking CAN Simple byte for byte.
+
+``OdriveSimulator`` runs every configured axis on one thread and one
+``VirtualBus`` (a real python-can back end: in-process, no arbitration, no
+rate limiting — see its docstring). What each node does, after the 0.5.x
+firmware (reference §1, ``can_simple.cpp``, ``axis.cpp``):
+
+* sends Heartbeat every ``heartbeat_rate_ms`` and Get_Encoder_Estimates every
+  ``encoder_rate_ms`` (defaults 100 ms / 10 ms), in the selected firmware's layout;
+* accepts only standard-ID frames with its node ID (an extended frame is ignored,
+  as the firmware checks ``is_extended == msg.isExt``); every accepted frame
+  feeds its watchdog;
+* answers getters sent as RTR, or as DLC 0 from 0.5.5;
+* follows Set_Input_Vel with the VEL_RAMP ramp (``vel_ramp_rate``) or, in
+  PASSTHROUGH, as fast as ``accel_limit`` allows; follows Set_Input_Pos in
+  position mode; clamps to its velocity limit (Set_Limits);
+* trips ``AXIS_ERROR_WATCHDOG_TIMER_EXPIRED`` when no frame arrived for
+  ``watchdog_timeout`` — in any state, as the firmware's check runs every
+  control cycle — and feeds the watchdog on entering closed loop;
+* on any axis error leaves closed loop (motor disarmed, the wheel coasts down);
+* Estop latches ``ESTOP_REQUESTED``; Clear_Errors clears the whole board (both
+  axes) from 0.5.2, one axis in 0.5.1; closed loop is refused while errors stand;
+* on entering closed loop in position mode sets input_pos to the current
+  position (the firmware does the same to avoid a jump); input_vel is kept.
+
+The plant reads wheel and steering motion through ``snapshot()``; tests inject
+faults with ``inject_error()`` and cut a node off with ``set_powered()``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import can
+
+from gateway.drivers.base import Clock, Status
+from gateway.drivers.config import OdriveConfig
+from gateway.drivers.odrive import OdriveAxes, from_message, to_message
+from protocols import odrive_can as oc
+from protocols.odrive_can import AxisError, AxisState, ControlMode, Firmware, InputMode
+
+COUNTS_PER_TURN = 8192  # a CUI AMT102-style encoder at its default CPR
+CALIBRATION_S = 0.2  # how long a requested calibration state lasts before IDLE
+BUS_VOLTAGE = 24.0
+
+
+@dataclass(frozen=True)
+class SimAxisState:
+    """What one simulated axis is doing (for the plant, tests and logs)."""
+
+    node_id: int
+    board: int
+    powered: bool
+    state: AxisState
+    axis_error: AxisError
+    motor_error: oc.MotorError
+    control_mode: ControlMode
+    input_mode: InputMode
+    input_vel: float
+    input_pos: float
+    pos: float
+    vel: float
+    vel_limit: float
+    frames_received: int
+
+
+@dataclass
+class _Node:
+    node_id: int
+    board: int
+    powered: bool = True
+    state: AxisState = AxisState.IDLE
+    axis_error: AxisError = AxisError.NONE
+    motor_error: oc.MotorError = oc.MotorError.NONE
+    encoder_error: oc.EncoderError = oc.EncoderError.NONE
+    controller_error: oc.ControllerError = oc.ControllerError.NONE
+    control_mode: ControlMode = ControlMode.POSITION_CONTROL  # the firmware's defaults
+    input_mode: InputMode = InputMode.PASSTHROUGH
+    input_vel: float = 0.0
+    input_torque: float = 0.0
+    input_pos: float = 0.0
+    vel_limit: float = 2.0  # controller.config.vel_limit default [turn/s]
+    current_limit: float = 10.0
+    pos: float = 0.0
+    vel: float = 0.0
+    last_feed_ns: int = 0
+    state_until_ns: int = 0
+    frames_received: int = 0
+    next_heartbeat_ns: int = 0
+    next_encoder_ns: int = 0
+
+    def snapshot(self) -> SimAxisState:
+        return SimAxisState(
+            self.node_id, self.board, self.powered, self.state, self.axis_error, self.motor_error,
+            self.control_mode, self.input_mode, self.input_vel, self.input_pos, self.pos, self.vel,
+            self.vel_limit, self.frames_received,
+        )
+
+
+class OdriveSimulator:
+    """A bus of simulated ODrive axes. ``start()`` / ``stop()`` (safe twice) or ``with``.
+
+    ``nodes`` are ``(node_id, board)`` or ``(node_id, board, vel_limit)``; without a
+    limit an axis has the firmware default of 2 turn/s until Set_Limits arrives.
+    """
+
+    def __init__(
+        self,
+        channel: str,
+        nodes: Iterable[tuple[int, int] | tuple[int, int, float]],
+        *,
+        firmware: Firmware = oc.FIRMWARE_NEWEST,
+        heartbeat_rate_ms: int = 100,
+        encoder_rate_ms: int = 10,
+        watchdog_timeout_s: float | None = 0.1,
+        vel_ramp_rate: float = 4.0,
+        accel_limit: float = 50.0,
+        pos_gain: float = 20.0,
+        clock: Clock = time.monotonic_ns,
+    ) -> None:
+        self.channel = channel
+        self.firmware = firmware
+        self._clock = clock
+        self._hb_ns = heartbeat_rate_ms * 1_000_000
+        self._enc_ns = encoder_rate_ms * 1_000_000
+        self._watchdog_ns = None if watchdog_timeout_s is None else int(watchdog_timeout_s * 1e9)
+        self._vel_ramp_rate = vel_ramp_rate
+        self._accel_limit = accel_limit
+        self._pos_gain = pos_gain
+        self._nodes: dict[int, _Node] = {}
+        for spec in nodes:
+            node = _Node(spec[0], spec[1])
+            if len(spec) > 2:
+                node.vel_limit = spec[2]  # as set over USB (controller.config.vel_limit)
+            self._nodes[node.node_id] = node
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._bus: can.BusABC | None = None
+        self._last_step_ns = 0
+
+    @classmethod
+    def from_config(cls, config: OdriveConfig, channel: str | None = None, **kwargs) -> OdriveSimulator:
+        return cls(
+            channel or config.channel,
+            [(a.node_id, a.board, a.vel_limit) for a in config.axes],
+            firmware=config.firmware,
+            heartbeat_rate_ms=config.heartbeat_rate_ms,
+            encoder_rate_ms=config.encoder_rate_ms,
+            watchdog_timeout_s=config.watchdog_timeout_s,
+            vel_ramp_rate=config.sim.vel_ramp_rate,
+            accel_limit=config.sim.accel_limit,
+            pos_gain=config.sim.pos_gain,
+            **kwargs,
+        )
+
+    # ------------------------------------------------------------------ control
+
+    def start(self) -> OdriveSimulator:
+        if self._thread is not None:
+            return self
+        self._bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
+        now = self._clock()
+        self._last_step_ns = now
+        with self._lock:
+            for i, node in enumerate(self._nodes.values()):
+                node.last_feed_ns = now  # apply_config() feeds the watchdog at boot
+                node.next_heartbeat_ns = now + (i * self._hb_ns) // max(1, len(self._nodes))
+                node.next_encoder_ns = now + (i * self._enc_ns) // max(1, len(self._nodes))
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=f"odrive-sim-{self.channel}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self._thread = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def __enter__(self) -> OdriveSimulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # --------------------------------------------------------- plant / test hooks
+
+    def snapshot(self) -> dict[int, SimAxisState]:
+        with self._lock:
+            return {n: node.snapshot() for n, node in self._nodes.items()}
+
+    def axis(self, node_id: int) -> SimAxisState:
+        with self._lock:
+            return self._nodes[node_id].snapshot()
+
+    def inject_error(self, node_id: int, axis_error: AxisError, motor_error: oc.MotorError = oc.MotorError.NONE) -> None:
+        """Raise an error in one axis, as a motor or encoder fault would."""
+        with self._lock:
+            node = self._nodes[node_id]
+            node.axis_error |= axis_error
+            node.motor_error |= motor_error
+
+    def set_powered(self, node_id: int, powered: bool) -> None:
+        """Cut a node off the bus (False: silent and deaf) or bring it back."""
+        with self._lock:
+            node = self._nodes[node_id]
+            node.powered = powered
+            if powered:
+                node.last_feed_ns = self._clock()
+
+    # ------------------------------------------------------------------ thread
+
+    def _run(self) -> None:
+        assert self._bus is not None
+        bus = self._bus
+        while not self._stop.is_set():
+            now = self._clock()
+            out: list[oc.Frame] = []
+            with self._lock:
+                self._step(now)
+                out.extend(self._cyclic(now))
+                wake = min([n.next_heartbeat_ns for n in self._nodes.values()]
+                           + ([n.next_encoder_ns for n in self._nodes.values()] if self._enc_ns else []))
+            for frame in out:
+                bus.send(to_message(frame))
+            timeout = min(max(0.0, (wake - self._clock()) / 1e9), 0.002)
+            msg = bus.recv(timeout=timeout)
+            while msg is not None:
+                with self._lock:
+                    replies = self._handle(msg, self._clock())
+                for frame in replies:
+                    bus.send(to_message(frame))
+                msg = bus.recv(timeout=0.0)
+
+    def _cyclic(self, now: int) -> list[oc.Frame]:
+        frames = []
+        for node in self._nodes.values():
+            if now >= node.next_heartbeat_ns:
+                node.next_heartbeat_ns = _next(node.next_heartbeat_ns, self._hb_ns, now)
+                if node.powered:
+                    frames.append(self._heartbeat(node))
+            if self._enc_ns and now >= node.next_encoder_ns:
+                node.next_encoder_ns = _next(node.next_encoder_ns, self._enc_ns, now)
+                if node.powered:
+                    frames.append(oc.encode_reply(node.node_id, oc.EncoderEstimates(node.pos, node.vel), self.firmware))
+        return frames
+
+    def _heartbeat(self, node: _Node) -> oc.Frame:
+        hb = oc.Heartbeat(
+            node.axis_error,
+            node.state,
+            motor_error_flag=bool(node.motor_error),
+            encoder_error_flag=bool(node.encoder_error),
+            controller_error_flag=bool(node.controller_error),
+            trajectory_done=True,
+        )
+        return oc.encode_reply(node.node_id, hb, self.firmware)
+
+    def _step(self, now: int) -> None:
+        dt = max(0.0, (now - self._last_step_ns) / 1e9)
+        self._last_step_ns = now
+        for node in self._nodes.values():
+            if not node.powered:
+                node.vel = _toward(node.vel, 0.0, self._vel_ramp_rate * dt)
+                node.pos += node.vel * dt
+                continue
+            if self._watchdog_ns is not None and now - node.last_feed_ns > self._watchdog_ns:
+                node.axis_error |= AxisError.WATCHDOG_TIMER_EXPIRED
+            if node.axis_error and node.state is not AxisState.IDLE:
+                node.state = AxisState.IDLE
+            if node.state not in (AxisState.IDLE, AxisState.CLOSED_LOOP_CONTROL) and now >= node.state_until_ns:
+                node.state = AxisState.IDLE
+            if node.state is AxisState.CLOSED_LOOP_CONTROL:
+                target = self._target_velocity(node)
+                if node.control_mode is ControlMode.VELOCITY_CONTROL and node.input_mode is InputMode.VEL_RAMP:
+                    rate = self._vel_ramp_rate
+                else:
+                    rate = self._accel_limit
+                node.vel = _toward(node.vel, target, rate * dt)
+            else:  # disarmed: the wheel coasts down
+                node.vel = _toward(node.vel, 0.0, self._vel_ramp_rate * dt)
+            node.pos += node.vel * dt
+
+    def _target_velocity(self, node: _Node) -> float:
+        if node.control_mode is ControlMode.POSITION_CONTROL:
+            target = self._pos_gain * (node.input_pos - node.pos) + node.input_vel
+        elif node.control_mode is ControlMode.VELOCITY_CONTROL:
+            target = node.input_vel
+        else:  # torque/voltage control is not modelled: hold still
+            target = 0.0
+        return max(-node.vel_limit, min(node.vel_limit, target))
+
+    def _handle(self, msg: can.Message, now: int) -> list[oc.Frame]:
+        if msg.is_extended_id or msg.is_error_frame or msg.arbitration_id > oc.STANDARD_ID_MAX:
+            return []
+        node = self._nodes.get(msg.arbitration_id >> oc.CMD_ID_BITS)
+        if node is None or not node.powered:
+            return []
+        node.last_feed_ns = now  # do_command(): every frame for the axis feeds the watchdog
+        node.frames_received += 1
+        try:
+            command = oc.decode_command(from_message(msg), self.firmware)
+        except ValueError:
+            return []
+        return self._apply(node, command, now)
+
+    def _apply(self, node: _Node, command: oc.Command | None, now: int) -> list[oc.Frame]:
+        fw = self.firmware
+        if command is None:
+            return []
+        if isinstance(command, oc.Request):
+            return [oc.encode_reply(node.node_id, self._answer(node, command.cmd), fw)]
+        if isinstance(command, oc.Estop):
+            node.axis_error |= AxisError.ESTOP_REQUESTED
+        elif isinstance(command, oc.ClearErrors):
+            board = [n for n in self._nodes.values() if n.board == node.board] if fw >= Firmware(0, 5, 2) else [node]
+            for n in board:
+                n.axis_error = AxisError.NONE
+                n.motor_error = oc.MotorError.NONE
+                n.encoder_error = oc.EncoderError.NONE
+                n.controller_error = oc.ControllerError.NONE
+        elif isinstance(command, oc.SetAxisState):
+            self._request_state(node, command.requested_state, now)
+        elif isinstance(command, oc.SetControllerMode):
+            node.control_mode, node.input_mode = command.control_mode, command.input_mode
+        elif isinstance(command, oc.SetInputVel):
+            node.input_vel, node.input_torque = command.input_vel, command.input_torque_ff
+        elif isinstance(command, oc.SetInputPos):
+            node.input_pos, node.input_vel, node.input_torque = command.input_pos, command.vel_ff, command.torque_ff
+        elif isinstance(command, oc.SetInputTorque):
+            node.input_torque = command.input_torque
+        elif isinstance(command, oc.SetLimits):
+            node.vel_limit, node.current_limit = command.velocity_limit, command.current_limit
+        elif isinstance(command, oc.SetVelLimit):
+            node.vel_limit = command.velocity_limit
+        elif isinstance(command, oc.SetLinearCount):
+            node.pos = command.position / COUNTS_PER_TURN
+        elif isinstance(command, oc.SetPosGain):
+            self._pos_gain = command.pos_gain
+        elif isinstance(command, oc.Reboot):
+            for n in [n for n in self._nodes.values() if n.board == node.board]:
+                fresh = _Node(n.node_id, n.board, last_feed_ns=now,
+                              next_heartbeat_ns=n.next_heartbeat_ns, next_encoder_ns=n.next_encoder_ns)
+                self._nodes[n.node_id] = fresh
+        elif isinstance(command, oc.SetAxisNodeId):
+            if command.node_id not in self._nodes:
+                del self._nodes[node.node_id]
+                node.node_id = command.node_id
+                self._nodes[node.node_id] = node
+        elif isinstance(command, oc.GetAdcVoltage):
+            return [oc.encode_reply(node.node_id, oc.AdcVoltage(0.0), fw)]
+        # Start_Anticogging, trajectory limits/inertia and gains do not change this model.
+        return []
+
+    def _request_state(self, node: _Node, state: AxisState, now: int) -> None:
+        if state is AxisState.IDLE:
+            node.state = AxisState.IDLE
+        elif state is AxisState.CLOSED_LOOP_CONTROL:
+            if node.axis_error:
+                return  # the motor will not arm while an error stands
+            node.last_feed_ns = now  # run_state_machine_loop feeds the watchdog on entry
+            if node.control_mode is ControlMode.POSITION_CONTROL:
+                node.input_pos = node.pos
+            node.state = AxisState.CLOSED_LOOP_CONTROL
+        elif not node.axis_error:
+            node.state = state
+            node.state_until_ns = now + int(CALIBRATION_S * 1e9)
+
+    def _answer(self, node: _Node, cmd: oc.CmdId) -> oc.Reply:
+        C = oc.CmdId
+        if cmd is C.GET_ENCODER_ESTIMATES:
+            return oc.EncoderEstimates(node.pos, node.vel)
+        if cmd is C.GET_ENCODER_COUNT:
+            shadow = round(node.pos * COUNTS_PER_TURN)
+            return oc.EncoderCount(shadow, shadow % COUNTS_PER_TURN)
+        if cmd is C.GET_MOTOR_ERROR:
+            return oc.MotorErrorReply(node.motor_error)
+        if cmd is C.GET_ENCODER_ERROR:
+            return oc.EncoderErrorReply(node.encoder_error)
+        if cmd is C.GET_SENSORLESS_ERROR:
+            return oc.SensorlessErrorReply(0)
+        if cmd is C.GET_CONTROLLER_ERROR:
+            return oc.ControllerErrorReply(node.controller_error)
+        if cmd is C.GET_IQ:
+            return oc.Iq(0.0, 0.0)
+        if cmd is C.GET_SENSORLESS_ESTIMATES:
+            return oc.SensorlessEstimates(0.0, 0.0)
+        if self.firmware >= Firmware(0, 5, 6):
+            return oc.BusVoltageCurrent(BUS_VOLTAGE, 0.0)
+        return oc.VbusVoltage(BUS_VOLTAGE)
+
+
+def _toward(value: float, target: float, step: float) -> float:
+    if value < target:
+        return min(target, value + step)
+    return max(target, value - step)
+
+
+def _next(due: int, period: int, now: int) -> int:
+    due += period
+    return due if due > now else now + period
+
+
+class SimulatedOdriveAxes(OdriveAxes):
+    """The ``odrive_sim`` back end: the real driver, unchanged, against simulated nodes.
+
+    Each instance runs its own simulator on a private virtual channel
+    (``<channel>/<id>``) so several gateways in one process never share a bus.
+    ``simulator`` is the plant's handle on wheel and steering motion.
+    """
+
+    _instances = 0
+
+    def __init__(self, config: OdriveConfig, *, clock: Clock = time.monotonic_ns) -> None:
+        super().__init__(config, clock=clock)
+        SimulatedOdriveAxes._instances += 1
+        self._channel = f"{config.channel}/{id(self):x}-{SimulatedOdriveAxes._instances}"
+        self.simulator = OdriveSimulator.from_config(config, channel=self._channel)
+
+    @property
+    def channel(self) -> str:
+        return self._channel
+
+    def _connect(self) -> Status:
+        self.simulator.start()
+        status = super()._connect()
+        if not self._link_open():
+            self.simulator.stop()
+        return status
+
+    def _close(self) -> None:
+        try:
+            super()._close()
+        finally:
+            self.simulator.stop()
+
+
+__all__ = ["OdriveSimulator", "SimAxisState", "SimulatedOdriveAxes"]
