@@ -10,11 +10,13 @@
     unrank; DP table already built), against picking from a pre-listed Python list with NumPy.
 
 Prints median and spread (min-max, and the interquartile range) per measurement and the ratios.
+Measurements alternate between the contenders, with the cyclic garbage collector off (as timeit).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import itertools
 import statistics
 import sys
@@ -47,12 +49,23 @@ def brute_force_paper() -> int:
     return kept
 
 
-def timed(fn: Callable[[], object], repeats: int) -> list[float]:
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter_ns()
-        fn()
-        out.append((time.perf_counter_ns() - t0) / 1e9)
+def timed(fns: list[Callable[[], object]], repeats: int) -> list[list[float]]:
+    """Seconds per call of each function, interleaved so a change of machine load hits all alike.
+
+    The cyclic garbage collector is off while timing (as in `timeit`): otherwise a collection
+    triggered by one function's garbage lands in whichever call comes next.
+    """
+    out: list[list[float]] = [[] for _ in fns]
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in range(repeats):
+            for fn, times in zip(fns, out):
+                t0 = time.perf_counter_ns()
+                fn()
+                times.append((time.perf_counter_ns() - t0) / 1e9)
+    finally:
+        gc.enable()
     return out
 
 
@@ -66,7 +79,7 @@ def summary(label: str, seconds: list[float], unit: str = "ms") -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--repeats", type=int, default=21)
     parser.add_argument("--draws", type=int, default=2000, help="single draws timed in (c)")
     args = parser.parse_args()
     paper = default_spec()
@@ -83,24 +96,26 @@ def main() -> int:
     assert brute_force_paper() == 5_664
     print(f"task sets benchmark (python {sys.version.split()[0]}, numpy {np.__version__})")
     print("(a) list the paper's 5,664 valid sets of 40,320 orderings")
-    brute = summary("brute force: itertools.permutations + filter", timed(brute_force_paper, args.repeats))
-    ours = summary("task_sets: DP table + pruned walk", timed(list_paper, args.repeats))
+    brute_t, list_t, count_t = timed([brute_force_paper, list_paper, count_twelve], args.repeats)
+    brute = summary("brute force: itertools.permutations + filter", brute_t)
+    ours = summary("task_sets: DP table + shared-suffix listing", list_t)
     print(f"  ratio brute force / task_sets = {brute / ours:.1f}x")
 
     print("(b) count the 12-task vocabulary (479,001,600 orderings; 44,858,880 valid)")
-    twelve_s = summary("task_sets: count_valid_sets from scratch", timed(count_twelve, args.repeats))
+    twelve_s = summary("task_sets: count_valid_sets from scratch", count_t)
     print(f"  ratio brute force of the 8-task paper vocabulary (a) / 12-task DP count = {brute / twelve_s:.1f}x"
           f"   (brute force of 12 tasks would be ~{brute * 11880 / 60:.0f} min at (a)'s rate)")
 
     print("(c) draw one uniform random valid set (paper spec, table built)")
     count_valid_sets(paper)
-    seeds = iter(range(10**9))
-    ours_draw = summary("task_sets: sample_valid_set(spec, seed)",
-                        timed(lambda: sample_valid_set(paper, next(seeds)), args.draws), unit="us")
     listed = list(enumerate_valid_sets(paper))
-    rngs = iter(np.random.default_rng(s) for s in range(10**9))
-    base_draw = summary("baseline: default_rng(seed), pick from a list",
-                        timed(lambda: listed[next(rngs).integers(len(listed))], args.draws), unit="us")
+    seeds = iter(range(10**9))
+    rng_seeds = iter(range(10**9))
+    ours_t, base_t = timed([lambda: sample_valid_set(paper, next(seeds)),
+                            lambda: listed[np.random.default_rng(next(rng_seeds)).integers(len(listed))]],
+                           args.draws)
+    ours_draw = summary("task_sets: sample_valid_set(spec, seed)", ours_t, unit="us")
+    base_draw = summary("baseline: default_rng(seed), pick from a list", base_t, unit="us")
     print(f"  ratio task_sets / pre-listed pick = {ours_draw / base_draw:.2f}x")
     return 0
 
