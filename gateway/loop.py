@@ -1,0 +1,716 @@
+"""The control loop: read every device -> estimate -> controllers -> supervisor -> kinematics -> write.
+
+One ``tick(now_ns, dt)`` is one pass of the ros2_control shape, with the time given:
+
+1. read every driver into one snapshot (a driver that raises becomes a fault string,
+   never an exception halfway through a tick);
+2. estimate: base and end-effector body poses from their trackers, Δp of the
+   condition's reference point (Eq. 1), the joint angles (u, v) of each bellows joint
+   from the disks at its two ends (constant curvature), the base twist measured by
+   the wheel and steering encoders, the participant's force from the handle F/T sensors;
+3. operator commands (from the command port, or ``command()`` in-process) judged by
+   the supervisor against this tick's health and acked;
+4. controllers: displacement (Algorithm 1) -> base twist; MRAC -> chamber pressures;
+5. the supervisor caps or zeroes that candidate; only what it returns is written;
+6. swerve kinematics turns the allowed twist into module setpoints (skipped, and every
+   wheel told zero with steering held, whenever the base may not move);
+7. write motors and pressures; publish gateway_state every few ticks.
+
+Why 200 Hz by default: 5 ms ticks resolve the deadman and a fault to one tick; the
+human-in-the-loop follower has a bandwidth of a few hertz, the ODrive encoder
+estimates arrive at 100 Hz and PneuDrive reports at 500 Hz, so faster ticks buy no
+control; and 8 axes at 200 Hz setpoints + their cyclic feedback take 33.5 % of a
+1 Mbit/s CAN bus (worst-case stuffing), under the 50 % budget, while the drivers rate
+limit setpoints to ``command_rate_hz`` whatever the loop rate (bench/control.py).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from gateway.command_port import CommandPort, CommandRequest
+from gateway.config import (
+    STIFFNESS_PRESETS,
+    ArmGeometry,
+    CmoGeometry,
+    Condition,
+    ConfigError,
+    DeadbandShape,
+    MracGains,
+    TrackerOffsets,
+)
+from gateway.controllers.displacement import DisplacementController
+from gateway.controllers.mrac import JointMrac
+from gateway.drivers.base import (
+    AxesReading,
+    AxisSetpoint,
+    Fault as DriverFault,
+    ForceTorqueSensor,
+    Lifecycle,
+    MotorAxes,
+    PoseReading,
+    PoseSource,
+    PressureLink,
+    PressureReading,
+    WrenchReading,
+)
+from gateway.kinematics.constant_curvature import joint_angles_from_frames
+from gateway.kinematics.frames import Pose, ReferencePoint, Twist2D, body_pose_from_tracker
+from gateway.kinematics.swerve import (
+    SwerveDrive,
+    forward_kinematics,
+    steer_angle_from_turns,
+    to_odrive,
+    wheel_speed_from_turns,
+)
+from gateway.supervisor import (
+    ActuatorCommand,
+    AxisHealth,
+    Decision,
+    Event,
+    Health,
+    Readiness,
+    State,
+    Supervisor,
+    SupervisorLimits,
+    Verdict,
+)
+from protocols.poses import pose_in_frame
+
+__all__ = ["Devices", "GatewayLoop", "LoopConfig", "MracMode", "TickResult", "Wiring", "condition_from_message"]
+
+log = logging.getLogger("comanip.gateway.loop")
+
+CLOSED_LOOP_CONTROL = 8  # ODrive AxisState
+_COVERED_AXIS_FAULTS = frozenset({"heartbeat_lost", "axis_error", "watchdog", "not_closed_loop"})
+_CAN_FAULTS = frozenset({"bus_error", "bus_error_frame", "tx_failed", "bus_open_failed"})
+_STALE_FAULTS = frozenset({"stale", "not_seen", "tracker_lost", "link_lost"})
+
+
+class MracMode:
+    OFF = "off"  # constant pressure: every chamber at the stiffness preset's bias
+    SETTLE = "settle"
+    FROZEN = "frozen"
+
+
+@dataclass(frozen=True)
+class Devices:
+    """The four device kinds, real or simulated; the loop talks only to these interfaces."""
+
+    motors: MotorAxes
+    pressure: PressureLink
+    force: Mapping[str, ForceTorqueSensor]
+    poses: PoseSource
+
+    def all(self) -> list[Any]:
+        return [self.motors, self.pressure, *self.force.values(), self.poses]
+
+
+@dataclass(frozen=True)
+class Wiring:
+    """Which axis drives which module, and which pressure joint is which arm joint."""
+
+    modules: tuple[tuple[str, str, str], ...]  # (module, wheel axis, steer axis) in SwerveGeometry order
+    joints: tuple[str, ...]  # pressure-link joint names, base to tip
+
+    @classmethod
+    def from_hardware(cls, hw: Any) -> Wiring:
+        """From a gateway.drivers.config.HardwareConfig (axes carry module and role)."""
+        rows = []
+        for m in hw.swerve.modules:
+            roles = {a.role: a.name for a in hw.odrive.axes if a.module == m.name}
+            if set(roles) != {"wheel", "steer"}:
+                raise ConfigError(f"odrive.axes: module {m.name} needs one wheel and one steer axis, has {sorted(roles)}")
+            rows.append((m.name, roles["wheel"], roles["steer"]))
+        return cls(tuple(rows), tuple(hw.pneumatic.joints))
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = 200.0
+    state_rate_hz: float = 100.0  # gateway_state messages per second (every rate/state_rate ticks)
+    swerve: Any = None  # gateway.config.SwerveGeometry (from the hardware file)
+    arm: ArmGeometry = field(default_factory=ArmGeometry)
+    cmo: CmoGeometry = field(default_factory=CmoGeometry)
+    trackers: TrackerOffsets = field(default_factory=TrackerOffsets)
+    mrac: MracGains = field(default_factory=MracGains)
+    limits: SupervisorLimits = field(default_factory=SupervisorLimits)
+    base_tracker: str = "base"
+    ee_tracker: str = "end_effector"
+    link_trackers: tuple[str, ...] = ("link_1", "link_2")  # on the links between the joints
+    handle_sensors: tuple[str, ...] = ("handle_left", "handle_right")
+    robot_sensor: str = "robot"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.rate_hz, (int, float)) and 1.0 <= self.rate_hz <= 2000.0):
+            raise ConfigError(f"loop.rate_hz: expected 1..2000 Hz, got {self.rate_hz!r}")
+        if not (0 < self.state_rate_hz <= self.rate_hz):
+            raise ConfigError(f"loop.state_rate_hz: expected (0, rate_hz], got {self.state_rate_hz!r}")
+        if len(self.link_trackers) != len(self.arm.joint_lengths) - 1:
+            raise ConfigError("loop.link_trackers: one tracker per link between joints")
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What the loop believes this tick (world frame unless noted); None = not known now."""
+
+    base: Pose | None
+    ee: Pose | None
+    q: np.ndarray | None  # (u0, v0, u1, v1, u2, v2)
+    twist_measured: Twist2D | None  # base frame, from the encoders
+    steer_angles: tuple[float, ...] | None
+    human_force: tuple[float, float, float] | None
+    robot_force: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True)
+class TickResult:
+    tick: int
+    t_ns: int
+    dt: float
+    decision: Decision
+    candidate: ActuatorCommand
+    setpoints: Mapping[str, AxisSetpoint]
+    estimate: Estimate
+    health: Health
+    verdicts: tuple[tuple[str, Verdict], ...]
+    compute_ns: int
+
+
+class _Heartbeats(Protocol):
+    last_heartbeat_ns: int | None
+
+
+class _LocalDeadman:
+    """The deadman source when no command port runs (in-process operator of an unpaced sim)."""
+
+    last_heartbeat_ns: int | None = None
+
+
+def condition_from_message(data: Mapping[str, Any]) -> tuple[str, Condition]:
+    """A protocol Condition (gateway_command.condition) -> (name, gateway.config.Condition)."""
+    try:
+        return str(data["name"]), Condition(
+            stiffness=data["stiffness_preset"],
+            reference_point=ReferencePoint(data["reference_point"]),
+            k_p=float(data["k_p"]),
+            delta_db=float(data["deadband_m"]),
+            deadband_shape=DeadbandShape(data["deadband_shape"]),
+            v_max=float(data["v_max_mps"]),
+        )
+    except KeyError as exc:
+        raise ConfigError(f"condition: missing field {exc.args[0]!r}") from None
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _world_vector(pose: Pose | None, local: tuple[float, float, float]) -> tuple[float, float, float]:
+    """A vector given in a body frame, in the world (the sensors sit on the CMO, axes with its frame)."""
+    if pose is None:
+        return local
+    v = pose.rotation @ np.asarray(local, dtype=float)
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+class GatewayLoop:
+    """The gateway's tick. Holds the controllers, the supervisor and the device handles."""
+
+    def __init__(self, devices: Devices, wiring: Wiring, config: LoopConfig, *,
+                 port: CommandPort | None = None, logger: logging.Logger = log) -> None:
+        if config.swerve is None:
+            raise ConfigError("loop.swerve: the swerve geometry is required (from the hardware file)")
+        self.devices = devices
+        self.wiring = wiring
+        self.config = config
+        self.port = port
+        self._log = logger
+        self.supervisor = Supervisor(config.limits)
+        self.swerve = SwerveDrive(config.swerve)
+        self._deadman: _Heartbeats = port if port is not None else _LocalDeadman()
+        self.condition_name: str | None = None
+        self.displacement: DisplacementController | None = None
+        self.mrac: JointMrac | None = None
+        self.mrac_mode = MracMode.OFF
+        self.tick_count = 0
+        self._health = Health()
+        self._estimate = Estimate(None, None, None, None, None, None, None)
+        self._last_pressures: tuple[tuple[float, ...], ...] | None = None
+        self._pending_faults: list[str] = []
+        self._enable_tried = False
+        self._swerve_synced = False
+        self._state_every = max(1, round(config.rate_hz / config.state_rate_hz))
+        self._last_poses: dict[str, tuple[Pose, int]] = {}  # for the state message while a tracker is out
+        self.listeners: list[Callable[[TickResult], None]] = []
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.config.rate_hz
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def connect(self) -> list[str]:
+        """Bring every device up read-only (axes idle); returns the faults reported."""
+        faults: list[str] = []
+        for dev in self.devices.all():
+            status = dev.connect()
+            faults += [self._fault_text(f) for f in status.faults]
+        for text in faults:
+            self._log.warning("connect: %s", text)
+        return faults
+
+    def close(self) -> None:
+        """Stop the base, then release every device (safe twice)."""
+        for dev in self.devices.all():
+            try:
+                if dev is self.devices.motors and dev.lifecycle is not Lifecycle.CLOSED:
+                    dev.write({})
+                dev.close()
+            except Exception as exc:  # closing must reach every device
+                self._log.error("close %s: %s", type(dev).__name__, exc)
+
+    # -- in-process operator -----------------------------------------------------------
+    def feed_local_heartbeat(self, now_ns: int) -> None:
+        """Deadman input when there is no command port (unpaced simulation runs only)."""
+        if self.port is not None:
+            raise RuntimeError("the deadman is fed by the command port's server heartbeats")
+        self._deadman.last_heartbeat_ns = now_ns
+
+    def command(self, name: str, now_ns: int, *, condition: Mapping[str, Any] | None = None, reason: str = "") -> Verdict:
+        """Apply one operator command now, against the last tick's health (as an ack would say)."""
+        return self._apply(name, condition, reason, now_ns)
+
+    # -- the tick ------------------------------------------------------------------------
+    def tick(self, now_ns: int, dt: float) -> TickResult:
+        t_start = time.perf_counter_ns()
+        snap = self._read()
+        est = self._estimate_from(snap)
+        health = self._health_from(snap, est, now_ns)
+        self._health, self._estimate = health, est
+        verdicts: list[tuple[str, Verdict]] = []
+        if self.port is not None:
+            for req in self.port.take_commands():
+                verdict = self._apply(req.command, req.condition, req.reason, now_ns)
+                self.port.ack(req, verdict.ok, verdict.reason, verdict.state.value)
+                verdicts.append((req.command, verdict))
+        candidate = self._control(est, dt)
+        decision = self.supervisor.step(candidate, health, now_ns)
+        for t in decision.transitions:
+            level = logging.WARNING if t.target is State.ESTOP else logging.INFO
+            self._log.log(level, "supervisor %s -> %s on %s%s", t.source.value, t.target.value, t.event.value,
+                          (": " + "; ".join(t.reasons)) if t.reasons else "")
+        setpoints = self._write(decision, est, dt)
+        if self.port is not None:
+            self.port.supervisor_state = decision.state.value
+            if self.tick_count % self._state_every == 0:
+                self.port.publish("gateway_state", self.state_payload(decision, est, health, now_ns, setpoints))
+        result = TickResult(self.tick_count, now_ns, dt, decision, candidate, setpoints, est, health,
+                            tuple(verdicts), time.perf_counter_ns() - t_start)
+        self.tick_count += 1
+        for listener in self.listeners:
+            listener(result)
+        return result
+
+    # -- 1. read -------------------------------------------------------------------------
+    def _read(self) -> dict[str, Any]:
+        snap: dict[str, Any] = {"faults": list(self._pending_faults)}
+        self._pending_faults.clear()
+
+        def guarded(key: str, fn: Callable[[], Any]) -> None:
+            try:
+                snap[key] = fn()
+            except Exception as exc:  # a driver fault becomes a stop, not a crash
+                snap[key] = None
+                snap["faults"].append(f"{key}.read raised {type(exc).__name__}: {exc}")
+
+        d = self.devices
+        guarded("axes", d.motors.read)
+        guarded("pressure", d.pressure.read)
+        guarded("poses", d.poses.read)
+        wrenches = {}
+        for name, sensor in d.force.items():
+            try:
+                wrenches[name] = sensor.read()
+            except Exception as exc:
+                wrenches[name] = None
+                snap["faults"].append(f"force[{name}].read raised {type(exc).__name__}: {exc}")
+        snap["wrenches"] = wrenches
+        return snap
+
+    # -- 2. estimate -----------------------------------------------------------------------
+    def _estimate_from(self, snap: dict[str, Any]) -> Estimate:
+        cfg = self.config
+        poses: PoseReading | None = snap["poses"]
+        seen = dict(poses.poses) if poses is not None else {}
+        base = body_pose_from_tracker(seen[cfg.base_tracker].pose, cfg.trackers.base) if cfg.base_tracker in seen else None
+        ee = body_pose_from_tracker(seen[cfg.ee_tracker].pose, cfg.trackers.end_effector) if cfg.ee_tracker in seen else None
+        q = None
+        if base is not None and ee is not None and all(n in seen for n in cfg.link_trackers):
+            # Joint j runs from the disk before it to the disk after it: the arm mount on the
+            # base, then the link trackers (mounted square to their disks), then the plate
+            # under the end effector.
+            links = [seen[n].pose for n in cfg.link_trackers]
+            bases = [base * cfg.arm.mount, *links]
+            tips = [*links, ee * cfg.arm.tip_to_ee.inverse()]
+            q = joint_angles_from_frames(bases, tips)
+        axes: AxesReading | None = snap["axes"]
+        twist = steer = None
+        if axes is not None:
+            try:
+                angles, speeds = [], []
+                for (module, wheel, steer_axis), geom in zip(self.wiring.modules, cfg.swerve.modules, strict=True):
+                    angles.append(steer_angle_from_turns(axes.axes[steer_axis].pos_estimate, geom, cfg.swerve))
+                    speeds.append(wheel_speed_from_turns(axes.axes[wheel].vel_estimate, geom, cfg.swerve))
+                steer = tuple(angles)
+                twist = forward_kinematics(angles, speeds, cfg.swerve)
+            except KeyError as exc:
+                snap["faults"].append(f"motors: no axis {exc.args[0]!r} in the reading")
+        cmo = ee * cfg.cmo.ee_to_centre if ee is not None else None
+        human = robot = None
+        wrenches: dict[str, WrenchReading | None] = snap["wrenches"]
+        handles = [wrenches.get(n) for n in cfg.handle_sensors]
+        if handles and all(w is not None and w.wrench is not None for w in handles):
+            f = np.sum([w.wrench[:3] for w in handles], axis=0)  # type: ignore[union-attr]
+            human = _world_vector(cmo, (float(f[0]), float(f[1]), float(f[2])))
+        rw = wrenches.get(cfg.robot_sensor)
+        if rw is not None and rw.wrench is not None:
+            robot = _world_vector(cmo, tuple(float(v) for v in rw.wrench[:3]))  # type: ignore[arg-type]
+        return Estimate(base, ee, q, twist, steer, human, robot)
+
+    def _health_from(self, snap: dict[str, Any], est: Estimate, now_ns: int) -> Health:
+        cfg = self.config
+        driver_faults: list[str] = list(snap["faults"])
+        can_errors: list[str] = []
+        axes_health: list[AxisHealth] = []
+        axes: AxesReading | None = snap["axes"]
+        if axes is not None:
+            errors = {f.source.split(" ")[0]: f.detail for f in axes.faults if f.code in ("axis_error", "watchdog")}
+            for name, fb in axes.axes.items():
+                axes_health.append(AxisHealth(name, fb.axis_error, errors.get(name, ""),
+                                              fb.state == CLOSED_LOOP_CONTROL, fb.heartbeat_t_ns or None))
+            for f in axes.faults:
+                if f.code in _CAN_FAULTS:
+                    can_errors.append(f"{f.source}: {f.detail}")
+                elif f.code not in _COVERED_AXIS_FAULTS:
+                    driver_faults.append(self._fault_text(f))
+        else:
+            can_errors.append("motors: no reading this tick")
+        required = [cfg.base_tracker, cfg.ee_tracker]
+        if self.mrac_mode != MracMode.OFF:
+            required += list(cfg.link_trackers)
+        poses: PoseReading | None = snap["poses"]
+        seen = dict(poses.poses) if poses is not None else {}
+        stamps = {n: (seen[n].t_ns if n in seen else None) for n in required}
+        if poses is not None:
+            driver_faults += [self._fault_text(f) for f in poses.faults
+                              if f.code not in _STALE_FAULTS and (f.source in required or f.source == "")]
+        pressure: PressureReading | None = snap["pressure"]
+        chambers: tuple[tuple[float, ...], ...] = ()
+        p_stamp = None
+        if pressure is not None:
+            joints = [pressure.joints.get(j) for j in self.wiring.joints]
+            if all(j is not None and j.t_ns for j in joints):
+                chambers = tuple(tuple(p / 1000.0 for p in j.measured) for j in joints)  # type: ignore[union-attr]
+                p_stamp = min(j.t_ns for j in joints)  # type: ignore[union-attr]
+            driver_faults += [self._fault_text(f) for f in pressure.faults if f.code not in _STALE_FAULTS]
+        wrenches: dict[str, WrenchReading | None] = snap["wrenches"]
+        f_stamps = [w.sample_t_ns if w is not None and w.sample_t_ns else None for n, w in wrenches.items()
+                    if n in cfg.handle_sensors]
+        force_stamp = None if not f_stamps or None in f_stamps else min(f_stamps)  # type: ignore[type-var]
+        for w in wrenches.values():
+            if w is not None:
+                if w.status:
+                    driver_faults.append(f"force[{w.sensor}]: status word 0x{w.status:08x}")
+                driver_faults += [self._fault_text(f) for f in w.faults if f.code not in _STALE_FAULTS]
+        speed = est.twist_measured.speed() if est.twist_measured is not None else None
+        return Health(
+            server_heartbeat_ns=self._deadman.last_heartbeat_ns,
+            pose_stamps_ns=stamps,
+            axes=tuple(axes_health),
+            can_errors=tuple(can_errors),
+            driver_faults=tuple(dict.fromkeys(driver_faults)),
+            base_speed_mps=speed,
+            human_force_n=est.human_force,
+            force_stamp_ns=force_stamp,
+            chamber_pressures_kpa=chambers,
+            pressure_stamp_ns=p_stamp,
+        )
+
+    @staticmethod
+    def _fault_text(f: DriverFault) -> str:
+        return f"{f.device} {f.source}: {f.code}: {f.detail}"[:128]
+
+    # -- 3. operator commands -----------------------------------------------------------
+    def _apply(self, name: str, condition: Mapping[str, Any] | None, reason: str, now_ns: int) -> Verdict:
+        sup = self.supervisor
+        try:
+            event = Event(name)
+        except ValueError:
+            return Verdict(False, f"refused: unknown command {name!r}", sup.state)
+        ready = Readiness(condition_set=self.displacement is not None,
+                          zeroed=self.displacement is not None and self.displacement.zeroed)
+        parsed: tuple[str, Condition] | None = None
+        if event is Event.SET_CONDITION:
+            if condition is None:
+                return Verdict(False, "refused: set_condition needs a condition", sup.state)
+            try:
+                parsed = condition_from_message(condition)
+            except ConfigError as exc:
+                return Verdict(False, f"refused: {exc}", sup.state)
+        if event is Event.ZERO and self.displacement is None:
+            return Verdict(False, "refused: no condition set (the reference point comes with it)", sup.state)
+        verdict = sup.request(event, now_ns, self._health, ready, reason)
+        self._log.info("command %s%s: %s%s", name, f" ({reason})" if reason else "",
+                       "ok" if verdict.ok else "refused", f" - {verdict.reason}" if verdict.reason else "")
+        if not verdict.ok:
+            return verdict
+        est = self._estimate
+        if event is Event.SET_CONDITION and parsed is not None:
+            self.condition_name, cond = parsed
+            if self.displacement is None:
+                self.displacement = DisplacementController(cond, self.config.cmo.ee_to_centre)
+            else:
+                self.displacement.set_condition(cond)  # drops p_{b->e,0}: zero again
+            if self.mrac is not None:
+                self.mrac.set_pressure_bias(cond.preset.p_bias_kpa)
+        elif event is Event.ZERO and self.displacement is not None:
+            if est.base is None or est.ee is None:
+                return Verdict(False, "refused: base or end-effector pose unknown", sup.state)
+            p0 = self.displacement.zero(est.base, est.ee)
+            self._log.info("zero: p_{b->e,0} = (%.3f, %.3f, %.3f) m", *p0)
+        elif event is Event.MRAC_SETTLE:
+            if self.mrac is None:
+                self.mrac = JointMrac(self.config.mrac, self._bias_kpa())
+            self.mrac.settle()
+            self.mrac_mode = MracMode.SETTLE
+        elif event is Event.MRAC_FREEZE:
+            if self.mrac is None:
+                self.mrac = JointMrac(self.config.mrac, self._bias_kpa())
+            self.mrac.freeze()
+            self.mrac_mode = MracMode.FROZEN
+        elif event is Event.CLEAR_ESTOP and verdict.clear_axis_errors:
+            try:
+                status = self.devices.motors.clear_errors()
+                self._pending_faults += [self._fault_text(f) for f in status.faults]
+            except Exception as exc:
+                self._pending_faults.append(f"motors.clear_errors raised {type(exc).__name__}: {exc}")
+        return verdict
+
+    def _bias_kpa(self) -> float:
+        cond = self.displacement.condition if self.displacement is not None else Condition()
+        return STIFFNESS_PRESETS[cond.stiffness].p_bias_kpa
+
+    # -- 4. controllers --------------------------------------------------------------------
+    def _control(self, est: Estimate, dt: float) -> ActuatorCommand:
+        twist = Twist2D()
+        disp = self.displacement
+        if disp is not None and disp.zeroed and est.base is not None and est.ee is not None:
+            twist = disp.step(est.base, est.ee)
+        n_joints = len(self.wiring.joints)
+        if self.mrac_mode == MracMode.OFF or self.mrac is None:
+            bias = self._bias_kpa()
+            pressures = tuple((bias,) * 4 for _ in range(n_joints))
+        elif est.q is not None and dt > 0:
+            out = self.mrac.step(est.q, dt)
+            pressures = tuple(tuple(float(p) for p in row) for row in out.pressures_kpa)
+        else:  # joint angles unknown this tick: hold (the supervisor stops the base anyway)
+            pressures = self._last_pressures or tuple((self._bias_kpa(),) * 4 for _ in range(n_joints))
+        return ActuatorCommand(twist, pressures)
+
+    # -- 6./7. kinematics and write -------------------------------------------------------
+    def _write(self, decision: Decision, est: Estimate, dt: float) -> Mapping[str, AxisSetpoint]:
+        motors = self.devices.motors
+        self._drives(decision, est)
+        setpoints: dict[str, AxisSetpoint] = {}
+        if decision.base_may_move and motors.lifecycle is Lifecycle.ENABLED and dt > 0:
+            if not self._swerve_synced:
+                self._sync_swerve(est)
+            cmd = self.swerve.step(decision.command.twist, dt)
+            for (module, wheel, steer), sp in zip(self.wiring.modules, to_odrive(cmd, self.config.swerve), strict=True):
+                setpoints[wheel] = AxisSetpoint(vel=sp.wheel_vel_turns_s)
+                setpoints[steer] = AxisSetpoint(vel=sp.steer_vel_ff_turns_s, pos=sp.steer_pos_turns)
+        else:
+            self._swerve_synced = False  # steering may drift while stopped: re-read it before moving
+        try:
+            result = motors.write(setpoints)  # {} = every wheel to zero, steering held
+            self._pending_faults += [self._fault_text(f) for f in result.faults]
+        except Exception as exc:
+            self._pending_faults.append(f"motors.write raised {type(exc).__name__}: {exc}")
+        pressures = decision.command.pressures_kpa
+        if pressures:
+            self._last_pressures = pressures
+            try:
+                out = self.devices.pressure.write({j: [p * 1000.0 for p in row] for j, row in zip(self.wiring.joints, pressures)})
+                self._pending_faults += [self._fault_text(f) for f in out.faults]
+            except Exception as exc:
+                self._pending_faults.append(f"pressure.write raised {type(exc).__name__}: {exc}")
+        return setpoints
+
+    def _drives(self, decision: Decision, est: Estimate) -> None:
+        motors = self.devices.motors
+        try:
+            if decision.drives_enabled and motors.lifecycle is Lifecycle.CONNECTED:
+                if not self._enable_tried:  # one attempt per arm; a failure is a fault (-> ESTOP)
+                    self._enable_tried = True
+                    status = motors.enable()
+                    if not status.ok:
+                        self._pending_faults += ["enable failed: " + self._fault_text(f) for f in status.faults]
+            elif not decision.drives_enabled:
+                self._enable_tried = False
+                if motors.lifecycle is Lifecycle.ENABLED:
+                    motors.disable()
+        except Exception as exc:
+            self._pending_faults.append(f"motors enable/disable raised {type(exc).__name__}: {exc}")
+
+    def _sync_swerve(self, est: Estimate) -> None:
+        if est.steer_angles is not None:
+            try:
+                self.swerve.reset(est.steer_angles)
+            except ValueError as exc:
+                self._pending_faults.append(f"swerve: {exc}")
+                return
+        self._swerve_synced = True
+
+    # -- state message ----------------------------------------------------------------------
+    def state_payload(self, decision: Decision, est: Estimate, health: Health, now_ns: int,
+                      setpoints: Mapping[str, AxisSetpoint]) -> dict[str, Any]:
+        def pose(name: str, p: Pose | None) -> dict[str, Any]:
+            if p is not None:
+                self._last_poses[name] = (p, now_ns)
+            if name not in self._last_poses:
+                return pose_in_frame(0.0, 0.0, 0.0, t_ns=0)  # never seen: identity, time 0
+            p, t_ns = self._last_poses[name]
+            x, y, z = (float(v) for v in p.position)
+            return pose_in_frame(x, y, z, quaternion=tuple(float(v) for v in p.quaternion), t_ns=t_ns)
+
+        def vec(v: Any) -> dict[str, float]:
+            v = (0.0, 0.0, 0.0) if v is None else v
+            return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+        def twist(t: Twist2D | None) -> dict[str, float]:
+            t = t or Twist2D()
+            return {"vx": t.v_x, "vy": t.v_y, "wz": t.omega}
+
+        cmo = est.ee * self.config.cmo.ee_to_centre if est.ee is not None else None
+        dp = self.displacement.delta_p if self.displacement is not None and self.displacement.zeroed else None
+        q = est.q
+        joints = [] if q is None else [{"u": float(q[2 * j]), "v": float(q[2 * j + 1])} for j in range(len(q) // 2)]
+        wheel_cmd = [float(setpoints[w].vel) if w in setpoints else 0.0 for _, w, _ in self.wiring.modules]
+        return {
+            "tick": self.tick_count,
+            "supervisor": decision.state.value,
+            "stop_reasons": [r[:128] for r in decision.stop_reasons][:32],
+            "condition": self.condition_name,
+            "mrac_mode": self.mrac_mode,
+            "cmo_pose": pose("cmo", cmo),
+            "base_pose": pose("base", est.base),
+            "ee_pose": pose("ee", est.ee),
+            "base_twist_cmd": twist(decision.command.twist),
+            "base_twist_measured": twist(est.twist_measured),
+            "arm_displacement": vec(dp),
+            "joint_angles": joints[:8],
+            "chamber_pressures_kpa": [list(r) for r in health.chamber_pressures_kpa][:8],
+            "pressure_cmd_kpa": [list(r) for r in decision.command.pressures_kpa][:8],
+            "human_force": vec(est.human_force),
+            "robot_force": vec(est.robot_force),
+            "wheel_speed_cmd": wheel_cmd[:8],
+            "steer_angle": list(est.steer_angles or ())[:8],
+            "faults": [f[:128] for f in health.driver_faults + health.can_errors][:32],
+        }
+
+
+# -- clocks and the runner ------------------------------------------------------------------
+
+class RealClock:
+    """Monotonic time. Waiting for the next tick is the command port's socket wait."""
+
+    paced = True
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    __call__ = now_ns
+
+    def wait_until(self, t_ns: int, service: Callable[[float], object] | None) -> None:
+        while True:
+            remaining = (t_ns - time.monotonic_ns()) / 1e9
+            if remaining <= 0:
+                return
+            if service is not None:
+                service(remaining)
+            else:
+                time.sleep(remaining)
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+
+class SimClock:
+    """Simulated monotonic time: advances only when the runner (or a driver's wait) says so."""
+
+    paced = False
+
+    def __init__(self, start_ns: int = 1_000_000_000) -> None:
+        self._t = int(start_ns)
+
+    def now_ns(self) -> int:
+        return self._t
+
+    __call__ = now_ns
+
+    def wait_until(self, t_ns: int, service: Callable[[float], object] | None) -> None:
+        self._t = max(self._t, int(t_ns))
+        if service is not None:
+            service(0.0)
+
+    def sleep(self, seconds: float) -> None:
+        self._t += max(0, int(seconds * 1e9))
+
+
+class World(Protocol):
+    """A simulated world the runner brings to each tick's time before the loop reads it."""
+
+    def step(self, now_ns: int) -> None: ...
+
+
+@dataclass
+class RunStats:
+    ticks: int = 0
+    overruns: int = 0  # ticks that started more than a period late (the schedule was reset)
+
+
+def run(loop: GatewayLoop, clock: RealClock | SimClock, *, world: World | None = None,
+        duration_s: float | None = None, should_stop: Callable[[], bool] = lambda: False) -> RunStats:
+    """Tick at the loop's rate until `duration_s` (clock time) or `should_stop()`.
+
+    dt handed to the controllers is the nominal period unless a tick was more than half a
+    period off schedule (then the measured time), so the discrete controllers keep one
+    discretisation while the clock jitters.
+    """
+    period_ns = round(1e9 / loop.config.rate_hz)
+    stats = RunStats()
+    service = loop.port.service if loop.port is not None else None
+    next_ns = clock.now_ns()
+    end_ns = None if duration_s is None else next_ns + int(duration_s * 1e9)
+    last_ns: int | None = None
+    while not should_stop():
+        now = clock.now_ns()
+        if end_ns is not None and now >= end_ns:
+            break
+        if world is not None:
+            world.step(now)
+        measured = period_ns if last_ns is None else now - last_ns
+        dt = period_ns / 1e9 if abs(measured - period_ns) <= period_ns // 2 else measured / 1e9
+        loop.tick(now, dt)
+        last_ns = now
+        stats.ticks += 1
+        next_ns += period_ns
+        if clock.now_ns() > next_ns + period_ns:
+            stats.overruns += 1
+            next_ns = clock.now_ns()
+        clock.wait_until(next_ns, service)
+    return stats
