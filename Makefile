@@ -26,7 +26,7 @@ csharp-test:
 	@if command -v mcs >/dev/null 2>&1 && command -v mono >/dev/null 2>&1 && [ -x unity_bridge/unity/Tests/run-mono.sh ]; then \
 		unity_bridge/unity/Tests/run-mono.sh; \
 	else \
-		echo "C# tests SKIPPED: mono (mcs) is not installed here; .ci/run installs it (apt-get install mono-mcs libnewtonsoft-json-cil-dev nunit-console)."; \
+		echo "C# tests SKIPPED: mono (mcs) is not installed here; .ci/run installs it (apt-get install mono-mcs libnewtonsoft-json-cil-dev nunit-console libnunit-cil-dev)."; \
 	fi
 
 demo: $(STAMP)
