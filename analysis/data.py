@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import bisect
 import csv
+import io
 import json
 import math
 import os
 import struct
+import zlib
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
@@ -30,8 +32,10 @@ from typing import Any
 
 import numpy as np
 import zstandard
-from mcap.exceptions import McapError
-from mcap.records import Channel, Message
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError, UnsupportedCompressionError
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Message
 from mcap.stream_reader import CRCValidationError, StreamReader
 
 from analysis.metrics import check_trajectory
@@ -365,14 +369,37 @@ def _merge_windows(windows: Iterable[tuple[int, int]]) -> tuple[list[int], list[
     return starts, ends
 
 
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
+_MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_bytes(chunk: Chunk) -> bytes:
+    """The chunk's records, decompressed and checked against its CRC (when it has one)."""
+    if chunk.compression == "zstd":
+        raw = zstandard.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame  # a dependency of mcap; imported only for lz4 files
+
+        raw = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        raw = chunk.data
+    else:
+        raise UnsupportedCompressionError(chunk.compression)
+    if chunk.uncompressed_crc and zlib.crc32(raw) != chunk.uncompressed_crc:
+        raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(raw), chunk)
+    return raw
+
+
 def read_cmo_poses(
     path: Path, windows: Iterable[tuple[int, int]] | None = None, problems: list[str] | None = None
 ) -> Trajectory:
     """Every /cmo_pose sample (by MCAP log time) inside the windows, or all of them.
 
     The file is read linearly with StreamReader so that a recording whose writer was killed
-    still gives everything up to the damage; what was lost is said in `problems`. Only messages
-    inside a window are JSON-decoded.
+    still gives everything up to the damage; what was lost is said in `problems`. Chunks are
+    split into records here rather than by mcap's reader: only the message header is unpacked,
+    and only pose messages inside a window are JSON-decoded (half the time of the library's
+    per-record objects on a session file).
     """
     problems = [] if problems is None else problems
     starts, ends = _merge_windows(windows) if windows is not None else ([], [])
@@ -381,41 +408,61 @@ def read_cmo_poses(
     ys: list[float] = []
     yaws: list[float] = []
     pose_channels: set[int] = set()
-    bad = Counter()
+    bad: Counter[str] = Counter()
+
+    def take(lt: int, blob: bytes) -> None:
+        if windows is not None:
+            k = bisect.bisect_right(starts, lt) - 1
+            if k < 0 or lt > ends[k]:
+                return
+        try:
+            env = json.loads(blob.decode("utf-8"))
+            if env.get("type") != "cmo_pose":
+                bad["not a cmo_pose envelope"] += 1
+                return
+            payload = env["payload"]
+            if payload.get("frame_id") != WORLD_FRAME:
+                bad[f"frame_id {payload.get('frame_id')!r} is not {WORLD_FRAME!r}"] += 1
+                return
+            pos = payload["pose"]["position"]
+            x, y = float(pos["x"]), float(pos["y"])
+            yaw = quaternion_yaw(payload["pose"]["orientation"])
+        except (ValueError, KeyError, TypeError, AttributeError):
+            bad["undecodable JSON payload"] += 1
+            return
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(yaw)):
+            bad["non-finite pose"] += 1
+            return
+        t.append(lt)
+        xs.append(x)
+        ys.append(y)
+        yaws.append(yaw)
+
+    def channel(c: Channel) -> None:
+        if c.topic == CMO_POSE_TOPIC:
+            pose_channels.add(c.id)
+
     try:
-        for record in StreamReader(str(path), validate_crcs=True).records:
-            if isinstance(record, Message):
-                if record.channel_id not in pose_channels:
-                    continue
-                lt = record.log_time
-                if windows is not None:
-                    k = bisect.bisect_right(starts, lt) - 1
-                    if k < 0 or lt > ends[k]:
-                        continue
-                try:
-                    env = json.loads(record.data)
-                    if env.get("type") != "cmo_pose":
-                        bad["not a cmo_pose envelope"] += 1
-                        continue
-                    payload = env["payload"]
-                    if payload.get("frame_id") != WORLD_FRAME:
-                        bad[f"frame_id {payload.get('frame_id')!r} is not {WORLD_FRAME!r}"] += 1
-                        continue
-                    pos = payload["pose"]["position"]
-                    x, y = float(pos["x"]), float(pos["y"])
-                    yaw = quaternion_yaw(payload["pose"]["orientation"])
-                except (ValueError, KeyError, TypeError, AttributeError):
-                    bad["undecodable JSON payload"] += 1
-                    continue
-                if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(yaw)):
-                    bad["non-finite pose"] += 1
-                    continue
-                t.append(lt)
-                xs.append(x)
-                ys.append(y)
-                yaws.append(yaw)
-            elif isinstance(record, Channel) and record.topic == CMO_POSE_TOPIC:
-                pose_channels.add(record.id)
+        for record in StreamReader(str(path), emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                raw = _chunk_bytes(record)
+                off, size = 0, len(raw)
+                while off < size:
+                    opcode, length = _RECORD_HEADER.unpack_from(raw, off)
+                    body, off = off + _RECORD_HEADER.size, off + _RECORD_HEADER.size + length
+                    if off > size:
+                        raise McapError(f"a record runs past the end of its chunk ({off} > {size} bytes)")
+                    if opcode == Opcode.MESSAGE:
+                        ch, _seq, lt, _pub = _MESSAGE_HEADER.unpack_from(raw, body)
+                        if ch in pose_channels:
+                            take(lt, raw[body + _MESSAGE_HEADER.size : off])
+                    elif opcode == Opcode.CHANNEL:
+                        channel(Channel.read(ReadDataStream(io.BytesIO(raw[body:off]))))
+            elif isinstance(record, Message):  # an unchunked file
+                if record.channel_id in pose_channels:
+                    take(record.log_time, record.data)
+            elif isinstance(record, Channel):
+                channel(record)
     except (McapError, CRCValidationError, zstandard.ZstdError, struct.error, EOFError) as exc:
         last = f"; last pose kept at log time {t[-1]} ns" if t else ""
         problems.append(

@@ -104,13 +104,13 @@ class _SessionWriter:
         self.writer = Writer(str(path / data.SESSION_MCAP), compression=CompressionType.ZSTD)
         self.writer.start(profile="", library="comanip analysis.synthetic")
         pose_schema = self.writer.register_schema(
-            "cmo_pose", SchemaEncoding.JSONSchema, json.dumps(envelope_schema("cmo_pose")).encode()
+            "comanip.cmo_pose", SchemaEncoding.JSONSchema, json.dumps(envelope_schema("cmo_pose")).encode()
         )
         event_schema = self.writer.register_schema(
-            "session_event", SchemaEncoding.JSONSchema, json.dumps(envelope_schema("session_event")).encode()
+            "comanip.session_event", SchemaEncoding.JSONSchema, json.dumps(envelope_schema("session_event")).encode()
         )
         self.pose_channel = self.writer.register_channel(data.CMO_POSE_TOPIC, MessageEncoding.JSON, pose_schema)
-        self.event_channel = self.writer.register_channel("/session_event", MessageEncoding.JSON, event_schema)
+        self.event_channel = self.writer.register_channel("/session/session_event", MessageEncoding.JSON, event_schema)
         self.seq = 0
         self.t_ns = 1_000 * NS  # server monotonic clock at the first go
         self.x = self.y = self.yaw = 0.0

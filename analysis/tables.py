@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -82,7 +82,6 @@ class Table:
     csv_rows: tuple[tuple[object, ...], ...]
     notes: tuple[str, ...] = ()
     in_report: bool = True
-    row_styles: tuple[bool, ...] = field(default=())  # True = a group row (bold label)
 
 
 Sample = Mapping[str, Sequence[float]]  # task -> values of one metric for one group
@@ -130,13 +129,12 @@ def descriptive_table(metric: str, groups: Mapping[str, Sample], name: str) -> T
     layout = row_layout(tasks)
     header = ("Task", *(f"{g} (mean ± SD)" for g in groups), *(f"{g} n" for g in groups))
     csv_header = ("task", *(f"{g}_{k}" for g in groups for k in ("mean", "sd", "n")))
-    rows, csv_rows, styles = [], [], []
+    rows, csv_rows = [], []
     for label, members, is_group in layout:
         summaries = [stats.summarize(_pooled(s, members)) for s in groups.values()]
         rows.append((Cell(label, is_group), *(Cell(stats.format_mean_sd(s)) for s in summaries),
                      *(Cell(str(s.n)) for s in summaries)))  # fmt: skip
         csv_rows.append((label, *(x for s in summaries for x in (s.mean, s.sd, s.n))))
-        styles.append(is_group)
     return Table(
         name=name,
         title=f"{_metric_title(metric)} per task, mean ± SD (sample SD)",
@@ -144,7 +142,6 @@ def descriptive_table(metric: str, groups: Mapping[str, Sample], name: str) -> T
         rows=tuple(rows),
         csv_header=csv_header,
         csv_rows=tuple(csv_rows),
-        row_styles=tuple(styles),
     )
 
 
@@ -161,7 +158,7 @@ def comparison_table(metric: str, label_a: str, a: Sample, label_b: str, b: Samp
     tests = [stats.brunner_munzel(_pooled(a, m), _pooled(b, m)) for _, m, _ in layout]
     adjusted = stats.bonferroni([t.p for t in tests])
     m = sum(1 for t in tests if not math.isnan(t.p))
-    rows, csv_rows, styles = [], [], []
+    rows, csv_rows = [], []
     for (label, members, is_group), test, p_adj in zip(layout, tests, adjusted, strict=True):
         sa, sb = stats.summarize(_pooled(a, members)), stats.summarize(_pooled(b, members))
         significant = not math.isnan(p_adj) and p_adj < stats.ALPHA
@@ -169,7 +166,6 @@ def comparison_table(metric: str, label_a: str, a: Sample, label_b: str, b: Samp
                      Cell(stats.format_p(p_adj), significant), Cell(f"{sa.n} / {sb.n}")))  # fmt: skip
         csv_rows.append((label, sa.mean, sa.sd, sa.n, sb.mean, sb.sd, sb.n, test.statistic, test.p_hat, test.p,
                          p_adj, test.note))  # fmt: skip
-        styles.append(is_group)
     notes = [
         f"p: two-sided Brunner-Munzel test of {label_a} against {label_b}, Bonferroni-corrected over the "
         f"{m} rows of this table that have a p-value (p × {m}, capped at 1); bold: corrected p < {stats.ALPHA}.",
@@ -186,7 +182,6 @@ def comparison_table(metric: str, label_a: str, a: Sample, label_b: str, b: Samp
                     "p_raw", "p_bonferroni", "note"),  # fmt: skip
         csv_rows=tuple(csv_rows),
         notes=tuple(notes),
-        row_styles=tuple(styles),
     )
 
 

@@ -200,6 +200,54 @@ def test_pose_windows_and_bad_messages(tmp_path):
     assert "1 /cmo_pose sample(s) with a repeated log time dropped" in text
 
 
+def library_poses(path: Path) -> list[tuple[int, float]]:
+    """(log time, x) of every /cmo_pose message as mcap's own StreamReader salvages them."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    ids, out = set(), []
+    try:
+        for r in StreamReader(str(path), validate_crcs=True).records:
+            if isinstance(r, Channel) and r.topic == data.CMO_POSE_TOPIC:
+                ids.add(r.id)
+            elif isinstance(r, Message) and r.channel_id in ids:
+                out.append((r.log_time, json.loads(r.data)["payload"]["pose"]["position"]["x"]))
+    except McapError:
+        pass
+    return sorted(out)
+
+
+@pytest.mark.parametrize("compression, chunked", [("zstd", True), ("lz4", True), ("none", True), ("none", False)])
+def test_pose_reader_agrees_with_the_mcap_library(tmp_path, compression, chunked):
+    from mcap.writer import CompressionType, Writer
+
+    path = tmp_path / "poses.mcap"
+    w = Writer(str(path), chunk_size=4096, compression=CompressionType[compression.upper()], use_chunking=chunked)
+    w.start()
+    sid = w.register_schema("comanip.cmo_pose", "jsonschema", b"{}")
+    other = w.register_channel("/gateway/in/gateway_state", "json", sid)
+    ch = w.register_channel(data.CMO_POSE_TOPIC, "json", sid)
+    rng = np.random.default_rng(5)
+    for i in range(3000):
+        x = float(rng.normal())
+        payload = {"timestamp": {"sec": 0, "nsec": 0}, "frame_id": "world",
+                   "pose": {"position": {"x": x, "y": 0.5, "z": 0.9}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}  # fmt: skip
+        blob = json.dumps({"type": "cmo_pose", "version": 1, "seq": i, "stamp_ns": i, "payload": payload}).encode()
+        w.add_message(ch if i % 3 else other, log_time=1000 + 10 * i, data=blob, publish_time=0)
+    w.finish()
+    expected = library_poses(path)
+    got = data.read_cmo_poses(path)
+    assert list(zip(got.t_ns.tolist(), got.x.tolist(), strict=True)) == expected and len(expected) == 2000
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) * 2 // 3])
+    problems: list[str] = []
+    cut = data.read_cmo_poses(path, problems=problems)
+    expected = library_poses(path)
+    assert list(zip(cut.t_ns.tolist(), cut.x.tolist(), strict=True)) == expected
+    assert 0 < len(expected) < 2000 and "truncated or corrupt" in problems[0]
+
+
 def test_find_sessions(tmp_path, study):
     root = tmp_path / "data"
     copy_session(study[0], root / "site" / "a")
