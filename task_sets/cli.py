@@ -28,7 +28,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
     def action(name: str, help_: str) -> argparse.ArgumentParser:
         sub = actions.add_parser(name, help=help_, description=help_)
-        sub.add_argument("--spec", metavar="FILE", help="YAML task-set spec (default: the paper's, task_sets/paper.yaml)")
+        sub.add_argument("--spec", metavar="FILE",
+                         help="YAML task-set spec (default: the paper's, task_sets/paper.yaml)")
         return sub
 
     action("count", "print the number of valid sets")
@@ -91,9 +92,10 @@ def _plan_lines(plan: ParticipantPlan, spec: TaskSpec) -> list[str]:
         lines.append(f"conditions ordered by {plan.condition_order}"
                      + (f", participant index {plan.participant_index}" if plan.participant_index is not None else ""))
     width = max((len(s.condition or "") for s in plan.sets), default=0)
+    rank_width = len(str(plan.n_valid - 1))
     for s in plan.sets:
         cond = f"  {s.condition:<{width}}" if s.condition is not None else ""
-        lines.append(f"  set {s.index:>2}  rank {s.rank:>5}{cond}  {' '.join(s.tasks)}")
+        lines.append(f"  set {s.index:>2}  rank {s.rank:>{rank_width}}{cond}  {' '.join(s.tasks)}")
     return lines
 
 

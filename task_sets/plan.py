@@ -109,7 +109,8 @@ class ParticipantPlan:
 def _check_id(participant_id: Any) -> str:
     if not isinstance(participant_id, str) or not participant_id or participant_id != participant_id.strip():
         # Surrounding spaces would silently give another seed; refuse instead.
-        raise PlanError(f"a participant id must be a non-empty pseudonym without surrounding spaces, got {participant_id!r}")
+        raise PlanError(
+            f"a participant id must be a non-empty pseudonym without surrounding spaces, got {participant_id!r}")
     return participant_id
 
 

@@ -9,14 +9,14 @@ across NumPy versions, and is exactly uniform for any size of range.
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, TypeAlias
 
 import numpy as np
 
 from task_sets.spec import TaskSpec
 from task_sets.valid_sets import TaskSet, count_valid_sets, unrank
 
-__all__ = ["RawSource", "bit_source", "sample_rank", "sample_valid_set", "uniform_below"]
+__all__ = ["RawSource", "Seed", "bit_source", "sample_rank", "sample_valid_set", "uniform_below"]
 
 
 class RawSource(Protocol):
@@ -25,7 +25,11 @@ class RawSource(Protocol):
     def random_raw(self, size: int) -> np.ndarray: ...
 
 
-def bit_source(rng_or_seed: int | np.random.SeedSequence | np.random.Generator | RawSource) -> RawSource:
+# What the sampling functions accept as a source of randomness.
+Seed: TypeAlias = int | np.random.SeedSequence | np.random.Generator | RawSource
+
+
+def bit_source(rng_or_seed: Seed) -> RawSource:
     """A raw word source: an int or SeedSequence seeds PCG64; a Generator lends its bit generator."""
     if isinstance(rng_or_seed, bool):
         raise TypeError("a seed must be an integer, not a bool")
@@ -60,7 +64,7 @@ def uniform_below(n: int, source: RawSource) -> int:
             return value
 
 
-def sample_rank(spec: TaskSpec, rng_or_seed: int | np.random.SeedSequence | np.random.Generator | RawSource) -> int:
+def sample_rank(spec: TaskSpec, rng_or_seed: Seed) -> int:
     """A uniform rank among the spec's valid sets."""
     total = count_valid_sets(spec)
     if total == 0:
@@ -68,6 +72,6 @@ def sample_rank(spec: TaskSpec, rng_or_seed: int | np.random.SeedSequence | np.r
     return uniform_below(total, bit_source(rng_or_seed))
 
 
-def sample_valid_set(spec: TaskSpec, rng_or_seed: int | np.random.SeedSequence | np.random.Generator | RawSource) -> TaskSet:
+def sample_valid_set(spec: TaskSpec, rng_or_seed: Seed) -> TaskSet:
     """A valid set drawn uniformly at random (every valid set equally likely)."""
     return unrank(spec, sample_rank(spec, rng_or_seed))

@@ -171,7 +171,8 @@ def _check(spec: TaskSpec) -> None:
     for i, task in enumerate(spec.tasks):
         where = f"tasks[{i}]"
         if not isinstance(task.name, str) or not _NAME_RE.match(task.name):
-            raise SpecError(src, f"{where}.name", f"must be a non-empty name without spaces or commas (got {task.name!r})")
+            raise SpecError(src, f"{where}.name",
+                            f"must be a non-empty name without spaces or commas (got {task.name!r})")
         if task.name in seen_names:
             raise SpecError(src, f"{where}.name", f"duplicate task {task.name!r} (also tasks[{seen_names[task.name]}])")
         seen_names[task.name] = i
@@ -252,7 +253,8 @@ def load_spec_from_mapping(mapping: Any, source: str = "<mapping>", path_prefix:
         if mapping is None:
             raise SpecError("<TaskSpec>", "", "is empty; expected a mapping with tasks and workspace")
         if not isinstance(mapping, Mapping):
-            raise SpecError("<TaskSpec>", "", f"must be a mapping with tasks and workspace, got {type(mapping).__name__}")
+            raise SpecError("<TaskSpec>", "",
+                            f"must be a mapping with tasks and workspace, got {type(mapping).__name__}")
         _keys(mapping, {"name", "tasks", "workspace", "end_at_start"}, {"tasks", "workspace"}, "", "<TaskSpec>")
         raw_tasks = mapping["tasks"]
         if not isinstance(raw_tasks, list):

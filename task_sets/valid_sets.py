@@ -127,7 +127,8 @@ def _indices(spec: TaskSpec, task_set: Sequence[str]) -> list[int]:
         raise ValueError(f"not a set of this spec: {twice[0]!r} appears more than once")
     missing = [name for name in table.names if name not in task_set]
     if missing:
-        raise ValueError(f"not a set of this spec: {missing[0]!r} is missing (a set holds all {len(table.names)} tasks)")
+        raise ValueError(
+            f"not a set of this spec: {missing[0]!r} is missing (a set holds all {len(table.names)} tasks)")
     return [table.index[name] for name in task_set]
 
 

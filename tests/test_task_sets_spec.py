@@ -121,9 +121,11 @@ BAD_SPECS = [
      "workspace: {half_extent_x: 1, half_extent_y: 1}\n", "tasks[0].dz", "unknown field"),
     ("misspelt top-level field", "tasks: [t_x+]\nworkspace: {half_extent_x: 1, half_extent_y: 1}\nend_at_stat: true\n",
      "end_at_stat", "unknown field"),
-    ("end_at_start not a bool", "tasks: [t_x+, t_x-]\nworkspace: {half_extent_x: 1, half_extent_y: 1}\nend_at_start: 1\n",
+    ("end_at_start not a bool",
+     "tasks: [t_x+, t_x-]\nworkspace: {half_extent_x: 1, half_extent_y: 1}\nend_at_start: 1\n",
      "end_at_start", "true or false"),
-    ("cannot end at the start", "tasks: [t_x+, t_y+]\nworkspace: {half_extent_x: 1, half_extent_y: 1}\nend_at_start: true\n",
+    ("cannot end at the start",
+     "tasks: [t_x+, t_y+]\nworkspace: {half_extent_x: 1, half_extent_y: 1}\nend_at_start: true\n",
      "end_at_start", "no set ends at the start"),
     ("too many tasks", "tasks: [" + ", ".join(f"{{name: t{i}, dx: 0, dy: 0, dyaw: {i + 1}}}" for i in range(21))
      + "]\nworkspace: {half_extent_x: 1, half_extent_y: 1}\n", "tasks", "at most 20"),
