@@ -71,7 +71,8 @@ def _grid(values: Sequence[Fraction]) -> tuple[int, ...]:
     return tuple(int(v * scale) for v in values)
 
 
-@functools.lru_cache(maxsize=16)
+# A 20-task table holds 2^20 counts (tens of MB), so only a few recent specs are kept.
+@functools.lru_cache(maxsize=4)
 def _table(spec: TaskSpec) -> _Table:
     n = len(spec.tasks)
     ws = spec.workspace
