@@ -118,8 +118,8 @@ class TrialRecord:
     goal_x: float
     goal_y: float
     goal_yaw: float
-    start_x: float
-    start_y: float
+    start_x: float | None  # CMO position at go as the server saw it (None if no pose had arrived)
+    start_y: float | None
     trajectory: Trajectory | None = field(default=None, compare=False)
 
 
@@ -283,8 +283,8 @@ def parse_trial_row(row: Mapping[str, str], where: str) -> TrialRecord:
         goal_x=_float(row["goal_x"], f("goal_x")),
         goal_y=_float(row["goal_y"], f("goal_y")),
         goal_yaw=_float(row["goal_yaw"], f("goal_yaw")),
-        start_x=_float(row["start_x"], f("start_x")),
-        start_y=_float(row["start_y"], f("start_y")),
+        start_x=_opt_float(row["start_x"], f("start_x")),
+        start_y=_opt_float(row["start_y"], f("start_y")),
     )
 
 

@@ -233,7 +233,7 @@ def write_session(root: Path, study: SyntheticStudy, index: int) -> Path:
         for set_index, cond in enumerate(conditions):
             factor, counts = CONDITIONS[cond]
             tasks = sample_valid_set(spec, rng)
-            plan_sets.append({"set_index": set_index, "condition": cond, "analysis": counts, "tasks": list(tasks)})
+            plan_sets.append({"set_index": set_index, "condition": cond, "counts_for_analysis": counts, "tasks": list(tasks)})
             sx, sy = 0.0, 0.0  # planned start of the next task: the previous goal
             for task in tasks:
                 goal = (sx + moves[task][0], sy + moves[task][1])
@@ -241,6 +241,7 @@ def write_session(root: Path, study: SyntheticStudy, index: int) -> Path:
                 while True:
                     abort = bool(rng.random() < study.abort_probability)
                     first = not trials or trials[-1]["set_index"] != set_index
+                    at_go = (sw.x, sw.y)
                     go, end, _, _ = _move(sw, task, goal, factor * skill, abort, PREROLL_S if first else 0.0)
                     sw.event(go, "trial_started", {"set_index": set_index, "task": task, "attempt": attempt})
                     sw.event(end, "trial_aborted" if abort else "trial_completed", {"set_index": set_index, "attempt": attempt})
@@ -249,7 +250,7 @@ def write_session(root: Path, study: SyntheticStudy, index: int) -> Path:
                         "condition": cond, "counts_for_analysis": str(counts).lower(), "task": task,
                         "attempt": attempt, "status": "aborted" if abort else "completed", "go_ns": go,
                         "completed_ns": "" if abort else end, "goal_x": goal[0], "goal_y": goal[1], "goal_yaw": 0.0,
-                        "start_x": sx, "start_y": sy,
+                        "start_x": round(at_go[0], 6), "start_y": round(at_go[1], 6),
                     })  # fmt: skip
                     if not abort:
                         break
