@@ -371,6 +371,7 @@ class WrenchReading:
     lost: int
     out_of_order: int
     faults: tuple[Fault, ...]
+    rdt_sequence: int = 0  # of the newest record (0 = none)
 
     @property
     def ok(self) -> bool:
