@@ -46,3 +46,33 @@ def parse_endpoint(text: str, default_port: int) -> Endpoint:
 
 def is_loopback_host(host: str) -> bool:
     return Endpoint(host, 0).is_loopback
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSpec:
+    """One link as the schemas name it (`x-links`): who binds, who connects, how frames look."""
+
+    name: str
+    binder: str
+    bind_socket: str
+    connector: str
+    connect_socket: str
+    default_port: int | None
+    framing: str
+    carries: str
+
+
+LINKS: tuple[LinkSpec, ...] = (
+    LinkSpec("headset.stream", "experiment server", "XPUB", "headset (Unity app, headset-sim)", "SUB",
+             HEADSET_STREAM_PORT, "[topic, envelope JSON]",
+             "goal, live CMO pose, prompts, session state, clock offsets; the latest message of each topic "
+             "is replayed to every new subscription"),
+    LinkSpec("headset.requests", "experiment server", "ROUTER", "headset (Unity app, headset-sim)", "DEALER",
+             HEADSET_REQUEST_PORT, "[envelope JSON]",
+             "hello/welcome, heartbeats, clock ping/pong, answers and their acks"),
+    LinkSpec("gateway.state", "gateway", "PUB", "experiment server", "SUB", GATEWAY_STATE_PORT,
+             "[topic, envelope JSON]", "the gateway's control-loop state"),
+    LinkSpec("gateway.commands", "gateway", "ROUTER", "experiment server", "DEALER", GATEWAY_COMMAND_PORT,
+             "[envelope JSON]", "commands and their acks; the server's heartbeat is the gateway's deadman"),
+    LinkSpec("recorder", "-", "-", "-", "-", None, "-", "server-internal records: logged, never sent on a socket"),
+)
