@@ -63,3 +63,30 @@ def test_meta_guids_are_unique() -> None:
              for m in PACKAGE_DIR.rglob("*.meta")]
     assert len(guids) > 20
     assert len(guids) == len(set(guids))
+
+
+def test_csharp_transport_settings_match_protocols_transport() -> None:
+    from protocols.transport import REQUEST_OPTIONS, STREAM_OPTIONS, TRANSPORT_MAX_BYTES
+
+    text = (PROTOCOL_DIR / "TransportSettings.cs").read_text(encoding="utf-8")
+    consts = dict(re.findall(r"public const int (\w+) = ([^;]+);", text))
+    assert int(consts["HeartbeatIvlMs"]) == REQUEST_OPTIONS.heartbeat_ivl_ms == STREAM_OPTIONS.heartbeat_ivl_ms
+    assert int(consts["HeartbeatTimeoutMs"]) == REQUEST_OPTIONS.heartbeat_timeout_ms
+    assert int(consts["HeartbeatTtlMs"]) == REQUEST_OPTIONS.heartbeat_ttl_ms
+    assert consts["TransportMaxBytes"] == "4 * ProtocolConstants.MaxMessageBytes"
+    assert TRANSPORT_MAX_BYTES == 4 * 64 * 1024
+    assert int(consts["StreamReceiveHwm"]) == STREAM_OPTIONS.rcvhwm
+    assert int(consts["RequestHwm"]) == REQUEST_OPTIONS.sndhwm == REQUEST_OPTIONS.rcvhwm
+    assert int(consts["LingerMs"]) == REQUEST_OPTIONS.linger_ms
+    assert int(consts["ReconnectIvlMs"]) == REQUEST_OPTIONS.reconnect_ivl_ms
+    assert int(consts["ReconnectIvlMaxMs"]) == REQUEST_OPTIONS.reconnect_ivl_max_ms
+
+
+def test_csharp_constants_match_the_python_codec() -> None:
+    from protocols.codec import MAX_MESSAGE_BYTES, PROTOCOL_VERSION, SUPPORTED_VERSIONS
+
+    text = (PROTOCOL_DIR / "ProtocolConstants.cs").read_text(encoding="utf-8")
+    assert f"ProtocolVersion = {PROTOCOL_VERSION};" in text
+    assert "MaxMessageBytes = 64 * 1024;" in text and MAX_MESSAGE_BYTES == 64 * 1024
+    versions = re.search(r"new List<int> \{ ([\d, ]+) \}", text).group(1)
+    assert tuple(int(v) for v in versions.split(",")) == SUPPORTED_VERSIONS

@@ -94,6 +94,9 @@ namespace Comanip.Headset.Protocol
             public long? Seq;
         }
 
+        /// <summary>Start of the ack reason the server gives a request from a connection it has not welcomed (server.NOT_WELCOMED).</summary>
+        public const string NotWelcomed = "not_welcomed";
+
         private static readonly HashSet<string> LinkOwnedTypes = new HashSet<string> { "hello", "heartbeat", "clock_ping", "clock_pong", "goodbye" };
 
         private readonly HeadsetLinkOptions _opt;
@@ -227,13 +230,27 @@ namespace Comanip.Headset.Protocol
             });
         }
 
-        /// <summary>Leaving on purpose (app quit): tell the server so it stops waiting.</summary>
-        public void Goodbye(string reason)
+        /// <summary>
+        /// Leaving on purpose (app quit): tell the server so it stops waiting. Returns false when
+        /// there is nobody to tell (not connected); otherwise the server's ack sets <see cref="GoodbyeAcked"/>.
+        /// </summary>
+        public bool Goodbye(string reason)
         {
-            if (_state == LinkState.Ready)
+            bool sent = _state == LinkState.Ready;
+            if (sent)
                 Send("goodbye", new GoodbyeMsg { ClientId = _opt.ClientId, Reason = reason });
             _state = LinkState.Idle;
+            return sent;
         }
+
+        /// <summary>The server acknowledged our goodbye (so nothing is left to deliver before closing).</summary>
+        public bool GoodbyeAcked
+        {
+            get { return _goodbyeAcked; }
+            private set { _goodbyeAcked = value; }
+        }
+
+        private volatile bool _goodbyeAcked;
 
         public bool TryTakeOutgoing(out byte[] frame)
         {
@@ -392,6 +409,19 @@ namespace Comanip.Headset.Protocol
                     return;
                 case "ack":
                     var ack = env.PayloadAs<AckMsg>();
+                    if (!ack.Ok && ack.Reason.StartsWith(NotWelcomed, StringComparison.Ordinal))
+                    {
+                        // The server no longer knows this connection (it restarted, or dropped us):
+                        // everything unacknowledged goes again after a fresh hello on the same socket.
+                        if (_state == LinkState.Ready)
+                        {
+                            Lose("server " + ServerId + " no longer knows this headset (" + ack.Reason + "); saying hello again");
+                            Connect(rxNs);
+                        }
+                        return;
+                    }
+                    if (ack.AckType == "goodbye")
+                        GoodbyeAcked = true;
                     Pending acked = TakePending(p => p.Seq == ack.AckSeq);
                     if (acked != null)
                         Emit(new LinkEvent { Kind = LinkEventKind.AnswerAcked, AnswerId = acked.Id, AnswerType = acked.Type, Ok = ack.Ok, Detail = ack.Reason });

@@ -66,6 +66,9 @@ namespace Comanip.Headset.Protocol
         /// <summary>The server's estimate of a peer's clock offset (peer - server), as logged by the recorder.</summary>
         public event Action<ClockOffsetMsg> ServerClockOffset;
 
+        /// <summary>The last live CMO pose as received (protocol frame), e.g. for alignment points; null before the first.</summary>
+        public CmoPoseMsg LatestCmoPose { get; private set; }
+
         public bool TimerRunning
         {
             get { return _timer.Running; }
@@ -81,7 +84,8 @@ namespace Comanip.Headset.Protocol
             switch (env.Type)
             {
                 case "cmo_pose":
-                    Raise(LiveCmoPose, ProtocolFrames.ToUnity(env.PayloadAs<CmoPoseMsg>()));
+                    LatestCmoPose = env.PayloadAs<CmoPoseMsg>();
+                    Raise(LiveCmoPose, ProtocolFrames.ToUnity(LatestCmoPose));
                     break;
                 case "task_goal":
                     var goal = env.PayloadAs<TaskGoalMsg>();

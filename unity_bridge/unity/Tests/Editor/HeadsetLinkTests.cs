@@ -201,6 +201,40 @@ namespace Comanip.Headset.Tests
         }
 
         [Test]
+        public void ANotWelcomedAckMeansTheServerRestartedAndTriggersANewHello()
+        {
+            var h = new Harness();
+            h.Link.Connect(h.Now);
+            h.Welcome();
+            h.Link.Submit("tlx_answer", Tlx());
+            h.Advance(1 * Ms);
+            var sent = h.Sent().Single(e => e.Type == "tlx_answer");
+            h.Reply("ack", new AckMsg { AckSeq = sent.Seq, AckType = "tlx_answer", Ok = false, Reason = "not_welcomed: send hello first" });
+            Assert.AreEqual(LinkState.AwaitingWelcome, h.Link.State);
+            Assert.AreEqual("hello", h.Sent().Single().Type);
+            Assert.IsFalse(h.Events().Any(e => e.Kind == LinkEventKind.AnswerAcked), "not a verdict on the answer");
+            h.Welcome();
+            Assert.AreEqual(1, h.Sent().Count(e => e.Type == "tlx_answer"), "the answer goes again");
+        }
+
+        [Test]
+        public void ARefusedAnswerIsReportedAndNotResent()
+        {
+            var h = new Harness();
+            h.Link.Connect(h.Now);
+            h.Welcome();
+            long id = h.Link.Submit("tlx_answer", Tlx());
+            h.Advance(1 * Ms);
+            var sent = h.Sent().Single(e => e.Type == "tlx_answer");
+            h.Reply("ack", new AckMsg { AckSeq = sent.Seq, AckType = "tlx_answer", Ok = false, Reason = "no open tlx_prompt tlx-0" });
+            var ev = h.Events().Single(e => e.Kind == LinkEventKind.AnswerAcked);
+            Assert.AreEqual(id, ev.AnswerId);
+            Assert.IsFalse(ev.Ok);
+            StringAssert.Contains("tlx-0", ev.Detail);
+            Assert.AreEqual(0, h.Link.PendingAnswers);
+        }
+
+        [Test]
         public void AnswersWaitForTheWelcome()
         {
             var h = new Harness();
@@ -324,14 +358,18 @@ namespace Comanip.Headset.Tests
         public void GoodbyeIsSentOnlyWhenConnected()
         {
             var h = new Harness();
-            h.Link.Goodbye("application quit");
+            Assert.IsFalse(h.Link.Goodbye("application quit"));
             Assert.IsEmpty(h.Sent());
             h.Link.Connect(h.Now);
             h.Welcome();
             h.Sent();
-            h.Link.Goodbye("application quit");
-            Assert.AreEqual("goodbye", h.Sent().Single().Type);
+            Assert.IsTrue(h.Link.Goodbye("application quit"));
+            var bye = h.Sent().Single();
+            Assert.AreEqual("goodbye", bye.Type);
             Assert.AreEqual(LinkState.Idle, h.Link.State);
+            Assert.IsFalse(h.Link.GoodbyeAcked);
+            h.Reply("ack", new AckMsg { AckSeq = bye.Seq, AckType = "goodbye", Ok = true, Reason = "" });
+            Assert.IsTrue(h.Link.GoodbyeAcked);
         }
     }
 }

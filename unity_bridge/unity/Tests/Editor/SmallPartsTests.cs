@@ -141,3 +141,44 @@ namespace Comanip.Headset.Tests
         }
     }
 }
+
+namespace Comanip.Headset.Tests
+{
+    [TestFixture]
+    public class TransportSettingsTests
+    {
+        private const string Key = "gS:jXs6YHaJDLQ[U$X0&pvQ]3g7ex[5%gF>o[}5a";
+
+        [Test]
+        public void LoopbackNeedsNoKeys()
+        {
+            Assert.IsNull(CurveKeys.Decide("127.0.0.1", "", "", ""));
+            Assert.IsNull(CurveKeys.Decide("localhost", null, null, null));
+            Assert.IsTrue(TransportSettings.IsLoopback("127.1.2.3"));
+            Assert.IsFalse(TransportSettings.IsLoopback("10.0.0.5"));
+        }
+
+        [Test]
+        public void OffLoopbackWithoutKeysIsAnErrorThatSaysWhatToSet()
+        {
+            var exc = Assert.Throws<ArgumentException>(() => CurveKeys.Decide("10.0.0.5", "", "", ""));
+            StringAssert.Contains("CURVE", exc.Message);
+        }
+
+        [Test]
+        public void KeysAreDecodedAndABadOneIsNamed()
+        {
+            CurveKeys keys = CurveKeys.Decide("10.0.0.5", Key, Key, Key);
+            Assert.AreEqual(32, keys.ServerPublic.Length);
+            var exc = Assert.Throws<FormatException>(() => CurveKeys.Decide("127.0.0.1", Key, "nope", Key));
+            StringAssert.Contains("headset secret key", exc.Message);
+        }
+
+        [Test]
+        public void Urls()
+        {
+            Assert.AreEqual("tcp://127.0.0.1:5560", TransportSettings.Url("127.0.0.1", 5560));
+            Assert.AreEqual("tcp://[::1]:5561", TransportSettings.Url("::1", 5561));
+        }
+    }
+}
