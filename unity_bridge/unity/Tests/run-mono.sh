@@ -43,6 +43,12 @@ mcs -langversion:7 -target:library -warnaserror+ -out:"$BUILD/Comanip.Headset.Te
     -r:"$BUILD/Comanip.Headset.Protocol.dll" -r:"$BUILD/Newtonsoft.Json.dll" -r:"$BUILD/nunit.framework.dll" -r:System.Core.dll \
     "${TEST_SRC[@]}"
 
+# Client/ needs UnityEngine and NetMQ, which are not on this machine (and are not faked): it is
+# checked for syntax only. It is compiled for real only inside a Unity project.
+mapfile -t CLIENT_SRC < <(find "$PKG/Runtime/Client" -name '*.cs' | sort)
+mcs --parse "${CLIENT_SRC[@]}"
+echo "csharp: Runtime/Client parsed (${#CLIENT_SRC[@]} files; syntax only, not compiled: no UnityEngine/NetMQ here)"
+
 export COMANIP_VECTORS_DIR="$REPO/protocols/vectors"
 status=0
 (cd "$BUILD" && nunit-console -nologo -noshadow -xml="$BUILD/TestResult.xml" "$BUILD/Comanip.Headset.Tests.dll") \

@@ -1,0 +1,231 @@
+using System;
+using System.Collections.Generic;
+using System.Text;
+using System.Threading;
+using Comanip.Headset.Protocol;
+using NetMQ;
+using NetMQ.Sockets;
+
+namespace Comanip.Headset.Client
+{
+    /// <summary>Where the experiment server is and how to reach it.</summary>
+    public sealed class HeadsetEndpoint
+    {
+        public string Host = "127.0.0.1";
+        public int StreamPort = 5560;
+        public int RequestPort = 5561;
+        /// <summary>Null for a plain connection (loopback only); see <see cref="CurveKeys.Decide"/>.</summary>
+        public CurveKeys Curve;
+    }
+
+    /// <summary>
+    /// NetMQ sockets for one <see cref="HeadsetLink"/>: a SUB on the server's stream and a DEALER
+    /// on its request ROUTER, both owned by one NetMQPoller thread. Everything that touches a
+    /// socket or the link's I/O side runs on that thread; the main thread only reads the link's
+    /// thread-safe side. Frames are time-stamped the moment the poller hands them over, and the
+    /// server's clock pings are answered from here, so clock samples do not wait for a Unity frame.
+    /// </summary>
+    public sealed class NetMqHeadsetTransport : IDisposable
+    {
+        private static readonly TimeSpan TickPeriod = TimeSpan.FromMilliseconds(5);
+        private static readonly TimeSpan GoodbyeWait = TimeSpan.FromMilliseconds(300);
+
+        private readonly HeadsetLink _link;
+        private readonly HeadsetEndpoint _endpoint;
+        private readonly NetMQPoller _poller = new NetMQPoller();
+        private readonly NetMQTimer _timer = new NetMQTimer(TickPeriod);
+        private readonly ManualResetEventSlim _goodbyeDone = new ManualResetEventSlim(false);
+        private SubscriberSocket _sub;
+        private DealerSocket _dealer;
+        private List<byte[]> _frames = new List<byte[]>();
+        private volatile bool _goodbyeRequested;
+        private bool _sentGoodbye;
+        private bool _started;
+        private bool _running;
+        private bool _disposed;
+
+        /// <summary>Frames the request socket would not take (high-water mark reached); they are dropped, not blocked on.</summary>
+        public int SendsDropped { get; private set; }
+
+        /// <summary>The last exception on the poller thread (null when none), for the main thread to log.</summary>
+        public string LastError { get; private set; }
+
+        public NetMqHeadsetTransport(HeadsetLink link, HeadsetEndpoint endpoint)
+        {
+            _link = link;
+            _endpoint = endpoint;
+        }
+
+        /// <summary>Open the sockets and start the poller thread. Call AsyncIO.ForceDotNet.Force() once before.</summary>
+        public void Start()
+        {
+            if (_started)
+                throw new InvalidOperationException("transport already started");
+            _started = true;
+            _sub = CreateSubscriber();
+            _dealer = CreateDealer();
+            _sub.ReceiveReady += OnStreamReady;
+            _timer.Elapsed += OnTick;
+            _poller.Add(_sub);
+            _poller.Add(_dealer);
+            _poller.Add(_timer);
+            _link.Connect(MonotonicClock.NowNs()); // before the poller runs: still the only thread touching the link
+            Flush();
+            _poller.RunAsync();
+            _running = true;
+        }
+
+        private static void Apply(NetMQSocket socket, int receiveHwm, int sendHwm, CurveKeys curve)
+        {
+            var o = socket.Options;
+            o.Linger = TimeSpan.FromMilliseconds(TransportSettings.LingerMs);
+            o.ReceiveHighWatermark = receiveHwm;
+            o.SendHighWatermark = sendHwm;
+            o.MaxMsgSize = TransportSettings.TransportMaxBytes;
+            o.HeartbeatInterval = TimeSpan.FromMilliseconds(TransportSettings.HeartbeatIvlMs);
+            o.HeartbeatTimeout = TimeSpan.FromMilliseconds(TransportSettings.HeartbeatTimeoutMs);
+            o.HeartbeatTtl = TimeSpan.FromMilliseconds(TransportSettings.HeartbeatTtlMs);
+            o.ReconnectInterval = TimeSpan.FromMilliseconds(TransportSettings.ReconnectIvlMs);
+            o.ReconnectIntervalMax = TimeSpan.FromMilliseconds(TransportSettings.ReconnectIvlMaxMs);
+            if (curve != null)
+            {
+                o.CurveCertificate = new NetMQCertificate(curve.ClientSecret, curve.ClientPublic);
+                o.CurveServerKey = curve.ServerPublic;
+            }
+        }
+
+        private SubscriberSocket CreateSubscriber()
+        {
+            var sub = new SubscriberSocket();
+            Apply(sub, TransportSettings.StreamReceiveHwm, TransportSettings.RequestHwm, _endpoint.Curve);
+            // One subscription per type: SUB matches prefixes, and the server's last-value cache
+            // replays each subscribed topic's newest message at once.
+            foreach (string topic in HeadsetLink.InboundTypes(ProtocolConstants.StreamLink))
+                sub.Subscribe(topic);
+            sub.Connect(TransportSettings.Url(_endpoint.Host, _endpoint.StreamPort));
+            return sub;
+        }
+
+        private DealerSocket CreateDealer()
+        {
+            var dealer = new DealerSocket();
+            Apply(dealer, TransportSettings.RequestHwm, TransportSettings.RequestHwm, _endpoint.Curve);
+            dealer.ReceiveReady += OnRequestReady;
+            dealer.Connect(TransportSettings.Url(_endpoint.Host, _endpoint.RequestPort));
+            return dealer;
+        }
+
+        private void OnStreamReady(object sender, NetMQSocketEventArgs e)
+        {
+            try
+            {
+                while (e.Socket.TryReceiveMultipartBytes(ref _frames))
+                {
+                    long rx = MonotonicClock.NowNs();
+                    if (_frames.Count != 2)
+                    {
+                        _link.StreamInbox.Reject(RejectReasons.Malformed, "expected [topic, envelope], got " + _frames.Count + " frames");
+                        continue;
+                    }
+                    _link.OnStreamFrame(Encoding.UTF8.GetString(_frames[0]), _frames[1], rx);
+                }
+            }
+            catch (Exception exc)
+            {
+                LastError = "stream: " + exc;
+            }
+        }
+
+        private void OnRequestReady(object sender, NetMQSocketEventArgs e)
+        {
+            try
+            {
+                while (e.Socket.TryReceiveMultipartBytes(ref _frames))
+                {
+                    long rx = MonotonicClock.NowNs();
+                    if (_frames.Count != 1)
+                    {
+                        _link.RequestInbox.Reject(RejectReasons.Malformed, "expected one frame, got " + _frames.Count);
+                        continue;
+                    }
+                    _link.OnRequestFrame(_frames[0], rx);
+                    Flush(); // a clock_pong leaves at once, not at the next tick
+                }
+            }
+            catch (Exception exc)
+            {
+                LastError = "requests: " + exc;
+            }
+        }
+
+        private void OnTick(object sender, NetMQTimerEventArgs e)
+        {
+            try
+            {
+                long now = MonotonicClock.NowNs();
+                if (_goodbyeRequested)
+                {
+                    if (!_sentGoodbye)
+                    {
+                        _sentGoodbye = true;
+                        if (!_link.Goodbye("application quit"))
+                            _goodbyeDone.Set(); // not connected: nobody to tell
+                        Flush();
+                    }
+                    else if (_link.GoodbyeAcked)
+                    {
+                        _goodbyeDone.Set();
+                    }
+                    return;
+                }
+                if (_link.Tick(now) == LinkAction.Reconnect)
+                {
+                    // A new DEALER drops whatever the old one still queued (stale heartbeats) and
+                    // gets a new routing id, so the server sees a fresh connection for the hello.
+                    _poller.Remove(_dealer);
+                    _dealer.ReceiveReady -= OnRequestReady;
+                    _dealer.Dispose();
+                    _dealer = CreateDealer();
+                    _poller.Add(_dealer);
+                    _link.Connect(now);
+                }
+                Flush();
+            }
+            catch (Exception exc)
+            {
+                LastError = "tick: " + exc;
+            }
+        }
+
+        private void Flush()
+        {
+            byte[] frame;
+            while (_link.TryTakeOutgoing(out frame))
+                if (!_dealer.TrySendFrame(TimeSpan.Zero, frame))
+                    SendsDropped++;
+        }
+
+        /// <summary>
+        /// Say goodbye (waiting at most 300 ms for the server's ack), stop the poller and dispose
+        /// every socket. NetMQConfig.Cleanup() is the owner's call, after all transports are disposed.
+        /// </summary>
+        public void Dispose()
+        {
+            if (_disposed)
+                return;
+            _disposed = true;
+            if (_running)
+            {
+                _goodbyeRequested = true;
+                _goodbyeDone.Wait(GoodbyeWait);
+                _poller.Stop();
+            }
+            _poller.Dispose();
+            if (_sub != null)
+                _sub.Dispose();
+            if (_dealer != null)
+                _dealer.Dispose();
+            _goodbyeDone.Dispose();
+        }
+    }
+}
