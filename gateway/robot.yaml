@@ -80,6 +80,7 @@ pneumatic:
   command_rate_hz: 200
   heartbeat_rate_hz: 10
   state_timeout_s: 0.25        # no PRESSURE_STATE from a joint for this long -> link_lost fault
+  connect_timeout_s: 1.0       # connect() waits this long for every joint's first state
   disable_action: hold         # hold | vent: what disable() asks of the boards
   sim:
     tau_s: 0.08

@@ -326,6 +326,7 @@ class PneumaticConfig:
     command_rate_hz: float
     heartbeat_rate_hz: float
     state_timeout_s: float
+    connect_timeout_s: float
     disable_action: str
     sim: PneumaticSimConfig = field(default_factory=PneumaticSimConfig)
 
@@ -396,6 +397,7 @@ def _pneumatic(s: _Section) -> PneumaticConfig:
         command_rate_hz=s.number("command_rate_hz", positive=True),
         heartbeat_rate_hz=s.number("heartbeat_rate_hz", positive=True),
         state_timeout_s=s.number("state_timeout_s", positive=True),
+        connect_timeout_s=s.number("connect_timeout_s", 1.0, positive=True),
         disable_action=s.text("disable_action", "hold", choices=PRESSURE_ACTIONS),
         sim=sim_cfg,
     )

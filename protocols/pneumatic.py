@@ -1,0 +1,202 @@
+"""The pneumatic link's codec: MAVLink 2 frames of ``pneumatic.xml``, signed both ways. No sockets.
+
+The dialect is defined in ``protocols/pneumatic.xml``; its Python is generated
+by pymavlink's mavgen into ``protocols/pneumatic_mavlink.py`` (committed, marked
+"do not edit"; ``tests/test_pneumatic_link.py`` regenerates it and compares, so
+the two cannot drift). Regenerate with::
+
+    python -m protocols.pneumatic_gen
+
+``PneumaticCodec`` is bytes in, messages out (h11's shape): ``encode_*`` return
+the signed frame to send, ``decode(datagram)`` returns the accepted messages and
+counts every rejection by reason. What it accepts, in this order:
+
+1. a MAVLink 2 frame (0xFD) with only the signed incompat flag (MAVLink 1 cannot
+   be signed, so it is never accepted) — else ``malformed`` / ``unsigned_rejected``;
+2. whose CRC, with the message's CRC_EXTRA, matches — else ``crc_errors``
+   (line noise, or a peer built from another version of the XML);
+3. whose signature, the first 6 bytes of SHA-256(key ‖ frame up to the
+   signature), matches — else ``bad_signature``. This is checked *before*
+   pymavlink sees the frame, because pymavlink records a stream's timestamp
+   before it compares signatures, so one forged frame with a far-future
+   timestamp could otherwise lock out the genuine sender;
+4. whose signing timestamp is newer than the last one from that (link, system,
+   component) stream — else ``replay_rejected`` (pymavlink's check).
+
+Signing authenticates and blocks replay; it does not encrypt. The key is 32
+bytes shared out of band (a file named in the hardware config) and never sent
+over the link. Signing timestamps are, as the MAVLink spec requires, wall-clock
+units of 10 µs since 2015-01-01; everything else in the messages is monotonic.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from protocols import pneumatic_mavlink as mav
+
+# A corrupted pressure command must never be accepted, whatever MAV_IGNORE_CRC says.
+mav.MAVLINK_IGNORE_CRC = 0
+
+KEY_LEN = 32
+_SIGNING_EPOCH_S = 1_420_070_400  # 2015-01-01T00:00:00Z
+_HEADER_LEN = mav.HEADER_LEN_V2
+_SIG_LEN = mav.MAVLINK_SIGNATURE_BLOCK_LEN
+
+PNEU_MODE_VENT = mav.PNEU_MODE_VENT
+PNEU_MODE_HOLD = mav.PNEU_MODE_HOLD
+PNEU_MODE_TRACK = mav.PNEU_MODE_TRACK
+PNEU_ROLE_GATEWAY = mav.PNEU_ROLE_GATEWAY
+PNEU_ROLE_CONTROLLER = mav.PNEU_ROLE_CONTROLLER
+FAULT_NAMES = {
+    mav.PNEU_FAULT_COMMAND_TIMEOUT: "COMMAND_TIMEOUT",
+    mav.PNEU_FAULT_SETPOINT_CLAMPED: "SETPOINT_CLAMPED",
+    mav.PNEU_FAULT_OVERPRESSURE: "OVERPRESSURE",
+    mav.PNEU_FAULT_SENSOR_RANGE: "SENSOR_RANGE",
+    mav.PNEU_FAULT_BOARD_LOST: "BOARD_LOST",
+    mav.PNEU_FAULT_SUPPLY_LOW: "SUPPLY_LOW",
+}
+MESSAGE_IDS = (mav.MAVLINK_MSG_ID_PNEU_HEARTBEAT, mav.MAVLINK_MSG_ID_PRESSURE_COMMAND, mav.MAVLINK_MSG_ID_PRESSURE_STATE)
+
+PneuHeartbeat = mav.MAVLink_pneu_heartbeat_message
+PressureCommand = mav.MAVLink_pressure_command_message
+PressureState = mav.MAVLink_pressure_state_message
+
+
+def fault_names(flags: int) -> str:
+    names = [name for bit, name in FAULT_NAMES.items() if flags & bit]
+    rest = flags & ~sum(FAULT_NAMES)
+    if rest:
+        names.append(f"0x{rest:X}")
+    return "|".join(names) or "NONE"
+
+
+def signing_timestamp(now_s: float | None = None) -> int:
+    """MAVLink signing time: 10 µs units since 2015-01-01 (wall clock, by the spec)."""
+    return int(((time.time() if now_s is None else now_s) - _SIGNING_EPOCH_S) * 100_000)
+
+
+@dataclass
+class CodecStats:
+    received: int = 0
+    sent: int = 0
+    unsigned_rejected: int = 0
+    bad_signature: int = 0
+    replay_rejected: int = 0
+    crc_errors: int = 0
+    malformed: int = 0
+    unknown_messages: int = 0
+    seq_gaps: int = 0
+    _last_seq: dict[tuple[int, int], int] = field(default_factory=dict, repr=False)
+
+    @property
+    def rejected(self) -> int:
+        return self.unsigned_rejected + self.bad_signature + self.replay_rejected + self.crc_errors + self.malformed
+
+
+class PneumaticCodec:
+    """One endpoint of the link: signs what it encodes, verifies what it decodes."""
+
+    def __init__(self, key: bytes, system_id: int, component_id: int, link_id: int = 0,
+                 *, initial_timestamp: int | None = None) -> None:
+        if len(key) != KEY_LEN:
+            raise ValueError(f"the signing key is {len(key)} bytes; MAVLink 2 signing uses {KEY_LEN}")
+        self._key = bytes(key)
+        self._mav = mav.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        signing = self._mav.signing
+        signing.secret_key = self._key
+        signing.sign_outgoing = True
+        signing.link_id = link_id
+        signing.timestamp = signing_timestamp() if initial_timestamp is None else initial_timestamp
+        self.system_id, self.component_id = system_id, component_id
+        self.stats = CodecStats()
+
+    # ------------------------------------------------------------------- encoding
+
+    def _pack(self, message: mav.MAVLink_message) -> bytes:
+        frame = message.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        self.stats.sent += 1
+        return frame
+
+    def heartbeat(self, time_ns: int, *, role: int, max_pressure: float, fault_flags: int = 0,
+                  num_joints: int = 3, chambers_per_joint: int = 4) -> bytes:
+        return self._pack(mav.MAVLink_pneu_heartbeat_message(
+            time_ns, max_pressure, fault_flags, role, num_joints, chambers_per_joint))
+
+    def pressure_command(self, time_ns: int, command_seq: int, pressure: Sequence[float], *,
+                         target_system: int, target_component: int, joint: int, mode: int) -> bytes:
+        return self._pack(mav.MAVLink_pressure_command_message(
+            time_ns, command_seq % 2**32, list(pressure), target_system, target_component, joint, mode))
+
+    def pressure_state(self, time_ns: int, last_command_seq: int, pressure: Sequence[float],
+                       setpoint: Sequence[float], valve: Sequence[int], *, fault_flags: int, joint: int,
+                       mode: int) -> bytes:
+        return self._pack(mav.MAVLink_pressure_state_message(
+            time_ns, last_command_seq % 2**32, list(pressure), list(setpoint), list(valve), fault_flags, joint, mode))
+
+    # ------------------------------------------------------------------- decoding
+
+    def decode(self, datagram: bytes) -> list[mav.MAVLink_message]:
+        """Every accepted message in one datagram (a datagram may carry several frames)."""
+        out = []
+        data = bytes(datagram)
+        i = 0
+        while i < len(data):
+            if data[i] != mav.PROTOCOL_MARKER_V2 or len(data) - i < _HEADER_LEN + 2:
+                self.stats.malformed += 1  # MAVLink 1, garbage, or a truncated frame
+                break
+            length, incompat = data[i + 1], data[i + 2]
+            signed = bool(incompat & mav.MAVLINK_IFLAG_SIGNED)
+            total = _HEADER_LEN + length + 2 + (_SIG_LEN if signed else 0)
+            if len(data) - i < total:
+                self.stats.malformed += 1
+                break
+            frame = data[i:i + total]
+            i += total
+            message = self._accept(frame, signed, incompat)
+            if message is not None:
+                out.append(message)
+        return out
+
+    def _accept(self, frame: bytes, signed: bool, incompat: int) -> mav.MAVLink_message | None:
+        s = self.stats
+        if incompat & ~mav.MAVLINK_IFLAG_SIGNED:
+            s.malformed += 1
+            return None
+        if not signed:
+            s.unsigned_rejected += 1
+            return None
+        length = frame[1]
+        msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+        kind = mav.mavlink_map.get(msg_id)
+        if kind is not None:
+            crc = mav.x25crc(frame[1:_HEADER_LEN + length])
+            crc.accumulate(bytes([kind.crc_extra]))
+            if crc.crc != int.from_bytes(frame[_HEADER_LEN + length:_HEADER_LEN + length + 2], "little"):
+                s.crc_errors += 1
+                return None
+        if hashlib.sha256(self._key + frame[:-6]).digest()[:6] != frame[-6:]:
+            s.bad_signature += 1
+            return None
+        if kind is None:
+            s.unknown_messages += 1
+            return None
+        try:
+            message = self._mav.decode(bytearray(frame))
+        except mav.MAVError as exc:
+            if "signature" in str(exc):
+                s.replay_rejected += 1  # signature was good: the timestamp went backwards
+            else:
+                s.malformed += 1
+            return None
+        stream = (frame[5], frame[6])
+        last = s._last_seq.get(stream)
+        if last is not None:
+            s.seq_gaps += (frame[4] - last - 1) % 256
+        s._last_seq[stream] = frame[4]
+        s.received += 1
+        return message

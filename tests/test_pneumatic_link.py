@@ -1,0 +1,255 @@
+"""The pneumatic MAVLink 2 link: generated code in sync with the XML, signing, and the client
+against the simulated controller over real UDP on 127.0.0.1."""
+
+from __future__ import annotations
+
+import os
+import socket
+import struct
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+import yaml
+
+from gateway.drivers.base import DriverError, Lifecycle
+from gateway.drivers.config import DEFAULT_PATH, PneumaticConfig, parse_hardware_config
+from gateway.drivers.pneumatic import MavlinkPressureLink
+from gateway.drivers.pneumatic_sim import PressureControllerSim, SimulatedPressureLink
+from protocols import pneumatic as pn
+from protocols import pneumatic_gen
+
+WAIT_S = 10.0
+KEY = bytes(range(32))
+OTHER_KEY = bytes(range(1, 33))
+
+
+def pneumatic_config(**overrides: Any) -> PneumaticConfig:
+    data = yaml.safe_load(DEFAULT_PATH.read_text())
+    data["pneumatic"].update({"state_timeout_s": 0.5, "connect_timeout_s": 3.0})
+    sim = overrides.pop("sim", {})
+    data["pneumatic"].update(overrides)
+    data["pneumatic"]["sim"].update(sim)
+    return parse_hardware_config(data).pneumatic
+
+
+def wait_for(predicate: Callable[[], Any], *, step: Callable[[], None] | None = None, timeout: float = WAIT_S) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if step is not None:
+            step()
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.005)
+    raise AssertionError("condition not reached")
+
+
+# --------------------------------------------------------------------------- the dialect
+
+
+def test_generated_module_matches_the_xml() -> None:
+    fresh = pneumatic_gen.render()
+    committed = pneumatic_gen.GENERATED.read_text(encoding="utf-8")
+    assert fresh == committed, "protocols/pneumatic_mavlink.py is stale: run python -m protocols.pneumatic_gen"
+    assert committed.splitlines()[1].startswith("# (pymavlink mavgen") and "do not edit" in committed.splitlines()[1]
+
+
+def test_message_ids_are_in_the_private_block_and_unused_publicly() -> None:
+    from pymavlink.dialects.v20 import all as public
+
+    assert all(58800 <= i < 58820 for i in pn.MESSAGE_IDS)
+    assert not set(pn.MESSAGE_IDS) & set(public.mavlink_map)
+
+
+def test_frame_layout_is_mavlink2_signed() -> None:
+    codec = pn.PneumaticCodec(KEY, 1, 1, link_id=7, initial_timestamp=1000)
+    frame = codec.pressure_command(5, 9, [100000.0, 0.0, 0.0, 0.0], target_system=2, target_component=1, joint=0,
+                                   mode=pn.PNEU_MODE_TRACK)
+    assert frame[0] == 0xFD and frame[2] == 0x01  # MAVLink 2, signed
+    assert (frame[5], frame[6]) == (1, 1)  # system, component
+    assert int.from_bytes(frame[7:10], "little") == 58801
+    assert len(frame) == 10 + frame[1] + 2 + 13
+    link_id, ts_low, ts_high = struct.unpack("<BIH", frame[-13:-6])
+    assert link_id == 7 and ts_low | ts_high << 32 == 1000
+
+
+# ------------------------------------------------------------------------- codec rejects
+
+
+def command(codec: pn.PneumaticCodec, joint: int = 1, p: float = 150000.0) -> bytes:
+    return codec.pressure_command(1, 1, [p] * 4, target_system=2, target_component=1, joint=joint, mode=pn.PNEU_MODE_TRACK)
+
+
+def test_codec_round_trip_and_every_rejection_counted() -> None:
+    tx = pn.PneumaticCodec(KEY, 1, 1, link_id=1)
+    rx = pn.PneumaticCodec(KEY, 2, 1, link_id=2)
+    good = command(tx)
+    [message] = rx.decode(good)
+    assert isinstance(message, pn.PressureCommand)
+    assert list(message.pressure) == [150000.0] * 4 and message.joint == 1
+
+    unsigned = pn.PneumaticCodec(KEY, 1, 1)
+    unsigned._mav.signing.sign_outgoing = False
+    assert rx.decode(command(unsigned)) == []
+    assert rx.stats.unsigned_rejected == 1
+
+    assert rx.decode(command(pn.PneumaticCodec(OTHER_KEY, 1, 1, link_id=1))) == []
+    assert rx.stats.bad_signature == 1
+
+    tampered = bytearray(command(tx))
+    tampered[12] ^= 0x40  # a payload bit flipped on the wire
+    assert rx.decode(bytes(tampered)) == []
+    assert rx.stats.crc_errors == 1
+
+    assert rx.decode(good) == []  # the same signed frame again
+    assert rx.stats.replay_rejected == 1
+
+    assert rx.decode(b"\xfe\x05" + bytes(20)) == []  # MAVLink 1 is never accepted
+    assert rx.decode(good[:15]) == []  # truncated
+    assert rx.stats.malformed == 2
+    assert rx.stats.received == 1 and rx.stats.rejected == 6
+
+
+def test_forged_future_timestamp_cannot_lock_out_the_sender() -> None:
+    tx = pn.PneumaticCodec(KEY, 1, 1, link_id=1)
+    rx = pn.PneumaticCodec(KEY, 2, 1)
+    forger = pn.PneumaticCodec(OTHER_KEY, 1, 1, link_id=1, initial_timestamp=tx._mav.signing.timestamp + 10**12)
+    assert rx.decode(command(forger)) == []  # same stream, wrong key, far-future timestamp
+    assert len(rx.decode(command(tx))) == 1  # the genuine sender is still heard
+    assert rx.stats.bad_signature == 1
+
+
+def test_several_frames_per_datagram_and_sequence_gaps() -> None:
+    tx = pn.PneumaticCodec(KEY, 1, 1, link_id=1)
+    rx = pn.PneumaticCodec(KEY, 2, 1)
+    frames = [command(tx, joint=j) for j in range(3)]
+    assert [m.joint for m in rx.decode(frames[0] + frames[1])] == [0, 1]
+    command(tx)  # sent but lost
+    rx.decode(command(tx))
+    assert rx.stats.seq_gaps == 2  # frames[2] and the lost one
+
+
+def test_key_must_be_32_bytes() -> None:
+    with pytest.raises(ValueError, match="32"):
+        pn.PneumaticCodec(b"short", 1, 1)
+    cfg = pneumatic_config()
+    with pytest.raises(DriverError, match="signing key"):
+        MavlinkPressureLink(cfg)  # the real back end never runs unsigned
+
+
+# ---------------------------------------------------------------- client vs the simulator
+
+
+def test_signed_round_trip_over_udp_tracks_pressures() -> None:
+    cfg = pneumatic_config()
+    with SimulatedPressureLink(cfg) as link:
+        status = link.connect()
+        assert status.ok, status.faults
+        assert link.simulator.address[0] == "127.0.0.1"
+        assert link.lifecycle is Lifecycle.CONNECTED
+        assert link.write({"joint_0": [1e5] * 4}).sent is False  # nothing before enable
+        assert link.simulator.modes() == [pn.PNEU_MODE_VENT] * 3  # boots vented, untouched by connect
+        assert link.enable().ok
+        target = {"joint_0": [120e3, 80e3, 120e3, 80e3], "joint_1": [150e3] * 4, "joint_2": [250e3, 0, 0, -5e3]}
+        step = lambda: link.write(target)  # noqa: E731
+        reading = wait_for(lambda: (r := link.read()) and r.joints["joint_1"].measured
+                           and abs(r.joints["joint_1"].measured[0] - 150e3) < 500 and r, step=step)
+        out = link.write(target)
+        assert out.commanded["joint_2"] == (200e3, 0.0, 0.0, 0.0)  # clamped to [0, max_pressure_pa]
+        assert out.clamped == ("joint_2",)
+        wait_for(lambda: abs(link.read().joints["joint_0"].measured[1] - 80e3) < 500, step=step)
+        assert reading.joints["joint_1"].mode == pn.PNEU_MODE_TRACK
+        assert link.simulator.setpoints()[2] == (200e3, 0.0, 0.0, 0.0)  # the sim never saw the unclamped value
+        stats = link.read().link
+        assert stats.received > 0 and stats.rejected == 0
+        assert link.disable().ok
+        wait_for(lambda: link.simulator.modes() == [pn.PNEU_MODE_HOLD] * 3)
+
+
+def test_enable_is_bumpless() -> None:
+    with SimulatedPressureLink(pneumatic_config()) as link:
+        assert link.connect().ok and link.enable().ok
+        wait_for(lambda: abs(link.read().joints["joint_0"].measured[0] - 100e3) < 500,
+                 step=lambda: link.write({"joint_0": [100e3] * 4}))
+        assert link.disable().ok
+        assert link.enable().ok  # re-arming starts from what the board holds, not from zero
+        assert link.write({}).commanded["joint_0"] == (100e3,) * 4
+
+
+def test_unsigned_and_badly_signed_commands_are_rejected_by_the_controller() -> None:
+    with SimulatedPressureLink(pneumatic_config()) as link:
+        assert link.connect().ok
+        sim = link.simulator
+        rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            unsigned = pn.PneumaticCodec(KEY, 1, 1)
+            unsigned._mav.signing.sign_outgoing = False
+            rogue.sendto(command(unsigned, joint=0, p=190e3), sim.address)
+            rogue.sendto(command(pn.PneumaticCodec(OTHER_KEY, 1, 1), joint=0, p=190e3), sim.address)
+            wait_for(lambda: sim.codec.stats.unsigned_rejected == 1 and sim.codec.stats.bad_signature == 1)
+        finally:
+            rogue.close()
+        assert sim.commands_applied == 0 and sim.setpoints()[0] == (0.0,) * 4
+        before = link.read().link.received
+        wait_for(lambda: link.read().link.received > before)  # the rogue did not become the controller's peer
+
+
+def test_client_rejects_a_controller_with_another_key() -> None:
+    impostor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    impostor.bind(("127.0.0.1", 0))
+    cfg = pneumatic_config(controller_port=impostor.getsockname()[1], connect_timeout_s=0.3)
+    link = MavlinkPressureLink(cfg, key=KEY)
+    try:
+        status = link.connect()  # heartbeats go out; nothing valid comes back
+        assert not status.ok and {f.code for f in status.faults} == {"link_lost"}
+        _, client = impostor.recvfrom(4096)
+        wrong = pn.PneumaticCodec(OTHER_KEY, 2, 1)
+        unsigned = pn.PneumaticCodec(KEY, 2, 1)
+        unsigned._mav.signing.sign_outgoing = False
+        for codec in (wrong, unsigned):
+            impostor.sendto(codec.pressure_state(1, 0, [1e5] * 4, [1e5] * 4, [0] * 4, fault_flags=0, joint=0,
+                                                 mode=pn.PNEU_MODE_TRACK), client)
+        reading = wait_for(lambda: (r := link.read()) and r.link.rejected == 2 and r)
+        assert (reading.link.bad_signature, reading.link.unsigned_rejected, reading.link.received) == (1, 1, 0)
+        assert "rejected_frames" in {f.code for f in reading.faults}
+        assert reading.joints["joint_0"].t_ns == 0  # nothing from the impostor was taken
+    finally:
+        link.close()
+        impostor.close()
+
+
+def test_controller_command_timeout_holds_and_is_reported() -> None:
+    with SimulatedPressureLink(pneumatic_config(sim={"command_timeout_s": 0.2})) as link:
+        assert link.connect().ok and link.enable().ok
+        wait_for(lambda: abs(link.read().joints["joint_2"].measured[3] - 90e3) < 500,
+                 step=lambda: link.write({"joint_2": [90e3] * 4}))
+        # the gateway stops commanding (but keeps reading)
+        reading = wait_for(lambda: (r := link.read()) and "controller_fault" in {f.code for f in r.faults} and r)
+        assert any("COMMAND_TIMEOUT" in f.detail for f in reading.faults)
+        assert link.simulator.modes() == [pn.PNEU_MODE_HOLD] * 3
+        assert link.simulator.pressures()[2][3] == pytest.approx(90e3, abs=1e3)  # held, not vented
+
+
+def test_vent_on_disable_when_configured() -> None:
+    with SimulatedPressureLink(pneumatic_config(disable_action="vent")) as link:
+        assert link.connect().ok and link.enable().ok
+        assert link.disable().ok
+        wait_for(lambda: link.simulator.modes() == [pn.PNEU_MODE_VENT] * 3)
+
+
+def test_link_loss_is_a_fault() -> None:
+    with SimulatedPressureLink(pneumatic_config(state_timeout_s=0.2)) as link:
+        assert link.connect().ok
+        wait_for(lambda: link.read().ok)
+        link.simulator.pause()
+        reading = wait_for(lambda: (r := link.read()) and {f.code for f in r.faults} == {"link_lost"} and r)
+        assert sorted(f.source for f in reading.faults) == ["joint_0", "joint_1", "joint_2"]
+        link.simulator.resume()
+        wait_for(lambda: link.read().ok)
+
+
+def test_simulator_binds_loopback_only() -> None:
+    with pytest.raises(ValueError, match="loopback"):
+        PressureControllerSim(os.urandom(32), host="0.0.0.0")
