@@ -16,9 +16,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from protocols import headset_rules as rules
 from protocols.codec import MAX_MESSAGE_BYTES, PROTOCOL_VERSION, SUPPORTED_VERSIONS
 from protocols.links import LINKS
 from protocols.schema import message_types
+from protocols.transport import STREAM_OPTIONS, TRANSPORT_MAX_BYTES
 
 HERE = Path(__file__).resolve().parent
 TEMPLATE = HERE / "protocol.template.md"
@@ -177,12 +179,7 @@ def common_types() -> str:
 
 def facts() -> dict[str, str]:
     """The numbers the prose quotes, read from the code that sets them."""
-    from protocols.transport import STREAM_OPTIONS, TRANSPORT_MAX_BYTES
-    from unity_bridge.config import HeadsetLinkConfig
-    from unity_bridge.headset_sim import HELLO_RETRY_NS
-    from unity_bridge.server import NOT_WELCOMED
-
-    cfg, opt = HeadsetLinkConfig(), STREAM_OPTIONS
+    opt = STREAM_OPTIONS
     return {
         "protocol_version": str(PROTOCOL_VERSION),
         "supported_versions": ", ".join(map(str, SUPPORTED_VERSIONS)),
@@ -192,13 +189,14 @@ def facts() -> dict[str, str]:
         "zmtp_timeout_ms": str(opt.heartbeat_timeout_ms),
         "zmtp_ttl_ms": str(opt.heartbeat_ttl_ms),
         "stream_sndhwm": str(opt.sndhwm),
-        "heartbeat_interval_ms": str(cfg.heartbeat_interval_ms),
-        "heartbeat_timeout_ms": str(cfg.heartbeat_timeout_ms),
-        "clock_sync_burst": str(cfg.clock_sync_burst),
-        "clock_sync_interval_s": f"{cfg.clock_sync_interval_s:g}",
-        "clock_ping_timeout_ms": str(cfg.clock_ping_timeout_ms),
-        "hello_retry_s": f"{HELLO_RETRY_NS / 1e9:g}",
-        "not_welcomed": NOT_WELCOMED,
+        "heartbeat_interval_ms": str(rules.HEARTBEAT_INTERVAL_MS),
+        "heartbeat_timeout_ms": str(rules.HEARTBEAT_TIMEOUT_MS),
+        "clock_sync_burst": str(rules.CLOCK_SYNC_BURST),
+        "clock_sync_interval_s": f"{rules.CLOCK_SYNC_INTERVAL_S:g}",
+        "clock_ping_timeout_ms": str(rules.CLOCK_PING_TIMEOUT_MS),
+        "hello_retry_s": f"{rules.HELLO_RETRY_MS / 1000:g}",
+        "server_silent_ms": str(rules.SERVER_SILENT_MS),
+        "not_welcomed": rules.NOT_WELCOMED,
     }
 
 

@@ -52,6 +52,7 @@ from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils.monitor import recv_monitor_message
 
 from protocols.codec import MAX_MESSAGE_BYTES
+from protocols.keys import load_public_key, load_secret_certificate
 from protocols.links import is_loopback_host
 
 log = logging.getLogger("comanip.transport")
@@ -105,8 +106,6 @@ class CurveServerKeys:
 
     @classmethod
     def load(cls, secret_file: str | Path, allowed_clients_dir: str | Path) -> CurveServerKeys:
-        from protocols.keys import load_secret_certificate
-
         public, secret = load_secret_certificate(secret_file)
         allowed = Path(allowed_clients_dir)
         if not allowed.is_dir():
@@ -125,8 +124,6 @@ class CurveClientKeys:
 
     @classmethod
     def load(cls, secret_file: str | Path, server_public_file: str | Path) -> CurveClientKeys:
-        from protocols.keys import load_public_key, load_secret_certificate
-
         public, secret = load_secret_certificate(secret_file)
         return cls(public, secret, load_public_key(server_public_file))
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from protocols import headset_rules as rules
 from protocols.links import HEADSET_REQUEST_PORT, HEADSET_STREAM_PORT, LOOPBACK
 from protocols.transport import (CURVE_MODES, REQUEST_OPTIONS, STREAM_OPTIONS, CurveServerKeys,
                                  TransportOptions, curve_required)
@@ -43,11 +44,11 @@ class HeadsetLinkConfig:
     server_secret_file: Path | None = None
     allowed_clients_dir: Path | None = None
     server_id: str = "experiment-server"
-    heartbeat_interval_ms: int = 250
-    heartbeat_timeout_ms: int = 1000
-    clock_sync_burst: int = 8
-    clock_sync_interval_s: float = 30.0
-    clock_ping_timeout_ms: int = 500
+    heartbeat_interval_ms: int = rules.HEARTBEAT_INTERVAL_MS
+    heartbeat_timeout_ms: int = rules.HEARTBEAT_TIMEOUT_MS
+    clock_sync_burst: int = rules.CLOCK_SYNC_BURST
+    clock_sync_interval_s: float = rules.CLOCK_SYNC_INTERVAL_S
+    clock_ping_timeout_ms: int = rules.CLOCK_PING_TIMEOUT_MS
     stream_options: TransportOptions = field(default=STREAM_OPTIONS, repr=False)
     request_options: TransportOptions = field(default=REQUEST_OPTIONS, repr=False)
 

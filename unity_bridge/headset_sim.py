@@ -31,14 +31,15 @@ from typing import Any, Callable, Protocol, TextIO
 import zmq
 
 from protocols.codec import PROTOCOL_VERSION, Encoder, Inbox, Message, encode_message
+from protocols.headset_rules import HELLO_RETRY_MS, NOT_WELCOMED, SERVER_SILENT_MS
 from protocols.links import HEADSET_REQUEST_PORT, HEADSET_STREAM_PORT, parse_endpoint
 from protocols.transport import (REQUEST_OPTIONS, STREAM_OPTIONS, CurveClientKeys, connect_url,
                                  make_socket)
-from unity_bridge.server import NOT_WELCOMED, reply_types, stream_types
+from unity_bridge.server import reply_types, stream_types
 
 TLX_SUBSCALES = ("mental", "physical", "temporal", "performance", "effort", "frustration")
 SCALE_RANGE = {"semantic_differential_7": (1, 7), "likert_5": (1, 5)}
-HELLO_RETRY_NS = 1_000_000_000
+HELLO_RETRY_NS = HELLO_RETRY_MS * 1_000_000
 SOFTWARE = "comanip-headset-sim 0.1.0"
 
 
@@ -415,7 +416,7 @@ class HeadsetSim:
         if self._dealer is None:
             return
         if self.welcomed:
-            if now - self._last_from_server_ns > max(4 * self._heartbeat_ns, 1_000_000_000):
+            if now - self._last_from_server_ns > max(4 * self._heartbeat_ns, SERVER_SILENT_MS * 1_000_000):
                 self._say("server silent: saying hello again")
                 self.welcomed = False
                 self._next_hello_ns = now

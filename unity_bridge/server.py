@@ -36,6 +36,7 @@ import zmq
 from protocols.clock import ClockEstimate, ClockSample, best_estimate, clock_sample
 from protocols.codec import (SUPPORTED_VERSIONS, Encoder, Inbox, Message, VersionMismatch, encode_message,
                              negotiate_version)
+from protocols.headset_rules import NOT_WELCOMED
 from protocols.schema import message_types
 from protocols.transport import (AllowListAuthenticator, SocketMonitor, bind, frame_fd, make_socket,
                                  send_routed, start_authenticator)
@@ -45,8 +46,6 @@ log = logging.getLogger("comanip.unity_bridge")
 
 STREAM_LINK = "headset.stream"
 REQUEST_LINK = "headset.requests"
-NOT_WELCOMED = "not_welcomed: send hello first"
-"""Reason of the ack refusing any request from a connection that has not been welcomed."""
 
 _HANDLED = frozenset({"hello", "heartbeat", "clock_ping", "clock_pong", "goodbye"})
 _PROMPT_OF_ANSWER = {"tlx_answer": "tlx_prompt", "survey_answer": "survey_prompt"}
