@@ -166,8 +166,9 @@ namespace Comanip.Headset.Client
                 }
             }
             _view.Tick(now);
-            if (_transport != null && _transport.LastError != null)
-                Debug.LogWarning("Comanip headset client: " + _transport.LastError, this);
+            string error = _transport != null ? _transport.TakeError() : null;
+            if (error != null)
+                Debug.LogWarning("Comanip headset client: " + error, this);
         }
 
         private void Raise(LinkEvent ev)

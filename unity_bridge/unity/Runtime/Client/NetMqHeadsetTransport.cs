@@ -47,8 +47,13 @@ namespace Comanip.Headset.Client
         /// <summary>Frames the request socket would not take (high-water mark reached); they are dropped, not blocked on.</summary>
         public int SendsDropped { get; private set; }
 
-        /// <summary>The last exception on the poller thread (null when none), for the main thread to log.</summary>
-        public string LastError { get; private set; }
+        private string _lastError;
+
+        /// <summary>The last exception on the poller thread since the previous call (null when none), for the main thread to log.</summary>
+        public string TakeError()
+        {
+            return Interlocked.Exchange(ref _lastError, null);
+        }
 
         public NetMqHeadsetTransport(HeadsetLink link, HeadsetEndpoint endpoint)
         {
@@ -110,6 +115,9 @@ namespace Comanip.Headset.Client
         {
             var dealer = new DealerSocket();
             Apply(dealer, TransportSettings.RequestHwm, TransportSettings.RequestHwm, _endpoint.Curve);
+            // ZMQ_IMMEDIATE: while the server is away a send fails at once instead of queueing
+            // stale heartbeats that would all arrive on reconnect; the link says hello again anyway.
+            dealer.Options.DelayAttachOnConnect = true;
             dealer.ReceiveReady += OnRequestReady;
             dealer.Connect(TransportSettings.Url(_endpoint.Host, _endpoint.RequestPort));
             return dealer;
@@ -132,7 +140,7 @@ namespace Comanip.Headset.Client
             }
             catch (Exception exc)
             {
-                LastError = "stream: " + exc;
+                _lastError = "stream: " + exc;
             }
         }
 
@@ -154,7 +162,7 @@ namespace Comanip.Headset.Client
             }
             catch (Exception exc)
             {
-                LastError = "requests: " + exc;
+                _lastError = "requests: " + exc;
             }
         }
 
@@ -178,22 +186,12 @@ namespace Comanip.Headset.Client
                     }
                     return;
                 }
-                if (_link.Tick(now) == LinkAction.Reconnect)
-                {
-                    // A new DEALER drops whatever the old one still queued (stale heartbeats) and
-                    // gets a new routing id, so the server sees a fresh connection for the hello.
-                    _poller.Remove(_dealer);
-                    _dealer.ReceiveReady -= OnRequestReady;
-                    _dealer.Dispose();
-                    _dealer = CreateDealer();
-                    _poller.Add(_dealer);
-                    _link.Connect(now);
-                }
+                _link.Tick(now);
                 Flush();
             }
             catch (Exception exc)
             {
-                LastError = "tick: " + exc;
+                _lastError = "tick: " + exc;
             }
         }
 
@@ -202,7 +200,10 @@ namespace Comanip.Headset.Client
             byte[] frame;
             while (_link.TryTakeOutgoing(out frame))
                 if (!_dealer.TrySendFrame(TimeSpan.Zero, frame))
+                {
                     SendsDropped++;
+                    _link.OnSendFailed(MonotonicClock.NowNs());
+                }
         }
 
         /// <summary>

@@ -20,14 +20,6 @@ namespace Comanip.Headset.Protocol
         Refused,
     }
 
-    /// <summary>What the transport must do after <see cref="HeadsetLink.Tick"/>.</summary>
-    public enum LinkAction
-    {
-        None,
-        /// <summary>Close the request socket (dropping whatever it still queues), open a new one, then call Connect.</summary>
-        Reconnect,
-    }
-
     public enum LinkEventKind
     {
         Connected,
@@ -59,9 +51,12 @@ namespace Comanip.Headset.Protocol
         public string ClientId = "headset-1";
         public string Role = "headset";
         public string Software = "comanip-unity 0.1.0";
-        public long HelloTimeoutNs = 2000000000L;
-        /// <summary>Longest wait between hello attempts (the wait doubles from HelloTimeoutNs up to this).</summary>
-        public long MaxRetryNs = 8000000000L;
+        /// <summary>hello is repeated after this long without a welcome (docs/protocol.md: every 1 s).</summary>
+        public long HelloTimeoutNs = 1000000000L;
+        /// <summary>Longest wait between hello attempts: the wait doubles from HelloTimeoutNs up to this.</summary>
+        public long MaxRetryNs = 1000000000L;
+        /// <summary>When the socket could not take the hello (no connection yet), try again this soon instead of HelloTimeoutNs.</summary>
+        public long HelloResendAfterSendFailureNs = 50000000L;
         public long RefusedRetryNs = 10000000000L;
         public int ClockBurstSize = 8;
         public long ClockPingSpacingNs = 50000000L;
@@ -111,6 +106,7 @@ namespace Comanip.Headset.Protocol
 
         private volatile LinkState _state = LinkState.Idle;
         private long _helloSentNs;
+        private bool _fastResendArmed;
         private long _helloTimeoutNs;
         private long _refusedRetryAtNs;
         private long _lastHeardNs;
@@ -213,9 +209,11 @@ namespace Comanip.Headset.Protocol
 
         // ---- I/O-thread side -------------------------------------------------------------------
 
-        /// <summary>A (new) request socket is connected: say hello.</summary>
+        /// <summary>Say hello (first contact, or again after a loss, a refusal or a hello without answer).</summary>
         public void Connect(long nowNs)
         {
+            if (_state != LinkState.AwaitingWelcome)
+                _fastResendArmed = true;
             _state = LinkState.AwaitingWelcome;
             _helloSentNs = nowNs;
             ConnectAttempts++;
@@ -251,6 +249,20 @@ namespace Comanip.Headset.Protocol
         }
 
         private volatile bool _goodbyeAcked;
+
+        /// <summary>
+        /// The transport could not hand a frame to its socket (ZMQ_IMMEDIATE: no connection yet).
+        /// Lost heartbeats do not matter, but a lost hello would cost a whole retry interval, so
+        /// while waiting for the welcome the hello goes again soon.
+        /// </summary>
+        public void OnSendFailed(long nowNs)
+        {
+            if (_state == LinkState.AwaitingWelcome && _fastResendArmed)
+            {
+                _fastResendArmed = false; // once per round of hellos: a server that is down is not polled at 20 Hz
+                _helloSentNs = Math.Min(_helloSentNs, nowNs - _helloTimeoutNs + _opt.HelloResendAfterSendFailureNs);
+            }
+        }
 
         public bool TryTakeOutgoing(out byte[] frame)
         {
@@ -301,8 +313,12 @@ namespace Comanip.Headset.Protocol
             Stream.Put(topic, env);
         }
 
-        /// <summary>Advance timers: hello retries, heartbeats, clock bursts, answers, loss detection.</summary>
-        public LinkAction Tick(long nowNs)
+        /// <summary>
+        /// Advance timers: hello retries, heartbeats, clock bursts, answers, loss detection. The
+        /// sockets are kept across a loss (ZeroMQ reconnects them by itself): the link only says
+        /// hello again until it is welcomed.
+        /// </summary>
+        public void Tick(long nowNs)
         {
             Pending sub;
             while (_submitted.TryDequeue(out sub))
@@ -313,18 +329,20 @@ namespace Comanip.Headset.Protocol
                     if (nowNs - _helloSentNs > _helloTimeoutNs)
                     {
                         _helloTimeoutNs = Math.Min(_helloTimeoutNs * 2, _opt.MaxRetryNs);
-                        _state = LinkState.Idle;
-                        return LinkAction.Reconnect;
+                        Connect(nowNs);
                     }
-                    return LinkAction.None;
+                    return;
                 case LinkState.Refused:
-                    return nowNs >= _refusedRetryAtNs ? LinkAction.Reconnect : LinkAction.None;
+                    if (nowNs >= _refusedRetryAtNs)
+                        Connect(nowNs);
+                    return;
                 case LinkState.Ready:
                     long timeout = Math.Max(_opt.MinLinkTimeoutNs, _opt.LinkTimeoutHeartbeats * _heartbeatIntervalNs);
                     if (nowNs - _lastHeardNs > timeout)
                     {
                         Lose("no answer from " + ServerId + " for " + (nowNs - _lastHeardNs) / 1000000 + " ms");
-                        return LinkAction.Reconnect;
+                        Connect(nowNs);
+                        return;
                     }
                     SendUnsentAnswers();
                     if (nowNs >= _nextHeartbeatNs)
@@ -333,9 +351,7 @@ namespace Comanip.Headset.Protocol
                         _nextHeartbeatNs = nowNs + _heartbeatIntervalNs;
                     }
                     TickClock(nowNs);
-                    return LinkAction.None;
-                default:
-                    return LinkAction.None;
+                    return;
             }
         }
 

@@ -51,10 +51,10 @@ namespace Comanip.Headset.Tests
                 Link.OnRequestFrame(Server.Encode(type, payload), Now);
             }
 
-            public LinkAction Advance(long ns)
+            public void Advance(long ns)
             {
                 Now += ns;
-                return Link.Tick(Now);
+                Link.Tick(Now);
             }
 
             public void Welcome(long? version = 1, bool accepted = true, string reason = "")
@@ -177,17 +177,16 @@ namespace Comanip.Headset.Tests
             long id = h.Link.Submit("tlx_answer", Tlx());
             h.Advance(1 * Ms);
             var first = h.Sent().Single(e => e.Type == "tlx_answer");
-            LinkAction action = LinkAction.None;
-            for (int i = 0; i < 200 && action == LinkAction.None; i++)
-                action = h.Advance(10 * Ms);
-            Assert.AreEqual(LinkAction.Reconnect, action);
-            Assert.AreEqual(LinkState.Idle, h.Link.State);
+            var hellos = new List<Envelope>();
+            for (int i = 0; i < 200 && hellos.Count == 0; i++)
+            {
+                h.Advance(10 * Ms);
+                hellos.AddRange(h.Sent().Where(e => e.Type == "hello"));
+            }
+            Assert.AreEqual(1, hellos.Count, "silence for 4 heartbeat intervals: hello again");
+            Assert.AreEqual(LinkState.AwaitingWelcome, h.Link.State);
             Assert.IsTrue(h.Events().Any(e => e.Kind == LinkEventKind.Disconnected));
             Assert.AreEqual(1, h.Link.PendingAnswers, "the answer is kept");
-
-            h.Sent();
-            h.Link.Connect(h.Now);
-            Assert.AreEqual("hello", h.Sent().Single().Type);
             h.Welcome();
             var again = h.Sent().Single(e => e.Type == "tlx_answer");
             Assert.Greater(again.Seq, first.Seq, "re-sent under a new seq");
@@ -253,15 +252,36 @@ namespace Comanip.Headset.Tests
             var gaps = new List<long>();
             long last = h.Now;
             h.Link.Connect(h.Now);
+            h.Sent();
             for (int i = 0; i < 1000 && gaps.Count < 4; i++)
-                if (h.Advance(1 * Ms) == LinkAction.Reconnect)
+            {
+                h.Advance(1 * Ms);
+                if (h.Sent().Any(e => e.Type == "hello"))
                 {
                     gaps.Add((h.Now - last) / Ms);
                     last = h.Now;
-                    h.Link.Connect(h.Now);
                 }
+            }
             CollectionAssert.AreEqual(new long[] { 101, 201, 301, 301 }, gaps);
             Assert.AreEqual(5, h.Link.ConnectAttempts);
+        }
+
+        [Test]
+        public void AHelloTheSocketRefusedGoesAgainSoon()
+        {
+            var h = new Harness();
+            h.Link.Connect(h.Now);
+            h.Sent();
+            h.Link.OnSendFailed(h.Now);
+            h.Advance(40 * Ms);
+            Assert.IsEmpty(h.Sent());
+            h.Advance(20 * Ms);
+            Assert.AreEqual("hello", h.Sent().Single().Type);
+            h.Link.OnSendFailed(h.Now);
+            h.Advance(100 * Ms);
+            Assert.IsEmpty(h.Sent(), "a second failure waits the normal interval");
+            h.Advance(1000 * Ms);
+            Assert.AreEqual("hello", h.Sent().Single().Type);
         }
 
         [Test]
@@ -272,8 +292,11 @@ namespace Comanip.Headset.Tests
             h.Welcome(null, false, "no common version");
             Assert.AreEqual(LinkState.Refused, h.Link.State);
             StringAssert.Contains("no common version", h.Events().Single(e => e.Kind == LinkEventKind.Refused).Detail);
-            Assert.AreEqual(LinkAction.None, h.Advance(400 * Ms));
-            Assert.AreEqual(LinkAction.Reconnect, h.Advance(101 * Ms));
+            h.Sent();
+            h.Advance(400 * Ms);
+            Assert.IsEmpty(h.Sent());
+            h.Advance(101 * Ms);
+            Assert.AreEqual("hello", h.Sent().Single().Type);
         }
 
         [Test]
