@@ -118,7 +118,7 @@ class Condition:
     stiffness: str = "medium"
     reference_point: ReferencePoint = ReferencePoint.CMO_CENTRE  # the paper's analysed sets
     k_p: float = 2.5  # 1/s, chosen: 0.5 m/s needs 0.2 m beyond the band
-    delta_db: float = 0.05  # m, chosen: above tracker noise and arm sag drift
+    delta_db: float = 0.08  # m, chosen: above tracker noise and the arm's rest-position scatter
     deadband_shape: DeadbandShape = DeadbandShape.RECTANGULAR  # the paper's
     v_max: float = 0.5  # m/s, the paper's safety limit
     k_yaw: float = 0.0  # 1/s, 0 = off (the paper commands no rotation)
@@ -340,23 +340,28 @@ class LeaderParams:
     """Simulated participant (chosen values; human-like, not fitted to the study's data)."""
 
     reaction_s: tuple[float, float] = (0.35, 0.08)  # mean, SD of the time from goal shown to first push
-    duration_base_s: float = 2.6  # planned minimum-jerk duration = base + per_m * distance
-    duration_per_m_s: float = 1.4
+    duration_base_s: float = 3.0  # planned minimum-jerk duration = base + per_m * distance
+    duration_per_m_s: float = 1.5
     duration_sd: float = 0.12  # relative spread of the planned duration
     k_hand: float = 350.0  # N/m, arm impedance of the participant toward the planned point
     c_hand: float = 90.0  # N s/m
-    k_hand_yaw: float = 40.0  # N m/rad, the participant also holds the CMO's heading
-    c_hand_yaw: float = 12.0
-    force_max: float = 45.0  # N, the most the participant pushes (horizontal)
-    torque_max: float = 15.0  # N m
+    k_hold: float = 1000.0  # N/m, holding still (co-contracted) at the goal or before moving
+    c_hold: float = 150.0  # N s/m
+    k_hand_yaw: float = 120.0  # N m/rad, the participant also holds the CMO's heading
+    c_hand_yaw: float = 25.0
+    force_max: float = 40.0  # N, the most the participant pushes (horizontal)
+    torque_max: float = 20.0  # N m (two hands ~0.45 m apart)
     noise_n: float = 2.0  # N, SD of the slowly varying force noise
     noise_tau_s: float = 0.3  # s, its correlation time
     tolerance_m: float = 0.03  # the participant stops walking within this of the goal
     stop_speed: float = 0.05  # m/s, and slower than this
+    lean_rate: float = 2.0  # 1/s, how fast the push grows when the CMO is stuck short of the goal
+    rejoin_m: float = 0.045  # walks it back if it drifts this far (below the study's completion tolerance)
 
     def __post_init__(self) -> None:
-        for name in ("duration_base_s", "k_hand", "force_max", "torque_max", "noise_tau_s", "tolerance_m", "stop_speed"):
+        for name in ("duration_base_s", "k_hand", "k_hold", "force_max", "torque_max", "noise_tau_s", "tolerance_m", "stop_speed", "rejoin_m"):
             _positive(getattr(self, name), f"leader.{name}")
-        for name in ("duration_per_m_s", "duration_sd", "c_hand", "k_hand_yaw", "c_hand_yaw", "noise_n"):
+        for name in ("duration_per_m_s", "duration_sd", "lean_rate", "c_hand", "c_hold", "k_hand_yaw", "c_hand_yaw", "noise_n"):
             _non_negative(getattr(self, name), f"leader.{name}")
         _require(self.reaction_s[0] >= 0 and self.reaction_s[1] >= 0, "leader.reaction_s", "mean and SD must be >= 0")
+        _require(self.rejoin_m > self.tolerance_m, "leader.rejoin_m", "must exceed tolerance_m, or the participant never settles")

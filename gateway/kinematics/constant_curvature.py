@@ -31,6 +31,7 @@ __all__ = [
     "joint_angles_from_frames",
     "joint_rotation",
     "joint_transform",
+    "joint_transform_position",
 ]
 
 _SMALL_PHI = 1e-6
@@ -59,11 +60,15 @@ def joint_rotation(u: float, v: float) -> np.ndarray:
     return np.eye(3) + a * wx + b * (wx @ wx)
 
 
+def joint_transform_position(u: float, v: float, length: float) -> np.ndarray:
+    """Tip-disk origin in the base-disk frame: L [v (1-cos phi)/phi^2, -u (1-cos phi)/phi^2, sin phi/phi]."""
+    a, b = _sinc_terms(math.hypot(u, v))
+    return length * np.array([v * b, -u * b, a])
+
+
 def joint_transform(u: float, v: float, length: float) -> Pose:
     """Tip disk in the base-disk frame for an inextensible arc of the given length."""
-    a, b = _sinc_terms(math.hypot(u, v))
-    position = length * np.array([v * b, -u * b, a])
-    return Pose(position, quat_from_matrix(joint_rotation(u, v)))
+    return Pose(joint_transform_position(u, v, length), quat_from_matrix(joint_rotation(u, v)))
 
 
 @dataclass(frozen=True)
@@ -75,14 +80,21 @@ class ArmFrames:
     end_effector: Pose
 
 
-def arm_forward(q: Sequence[float], arm: ArmGeometry) -> ArmFrames:
-    """Forward model of the 3-joint arm: q = (u0, v0, u1, v1, u2, v2)."""
+def arm_forward(q: Sequence[float], arm: ArmGeometry, lengths: Sequence[float] | None = None) -> ArmFrames:
+    """Forward model of the 3-joint arm: q = (u0, v0, u1, v1, u2, v2).
+
+    ``lengths`` overrides the joints' arc lengths (bellows extend and compress); the
+    joint angles, and so their estimate from disk orientations, do not depend on them.
+    """
     if len(q) != 2 * len(arm.joint_lengths):
         raise ValueError(f"arm_forward needs {2 * len(arm.joint_lengths)} joint coordinates, got {len(q)}")
+    arcs = arm.joint_lengths if lengths is None else tuple(lengths)
+    if len(arcs) != len(arm.joint_lengths):
+        raise ValueError(f"arm_forward needs {len(arm.joint_lengths)} joint lengths, got {len(arcs)}")
     bases: list[Pose] = []
     tips: list[Pose] = []
     frame = arm.mount
-    for j, length in enumerate(arm.joint_lengths):
+    for j, length in enumerate(arcs):
         bases.append(frame)
         frame = frame * joint_transform(q[2 * j], q[2 * j + 1], length)
         tips.append(frame)

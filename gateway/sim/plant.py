@@ -9,9 +9,11 @@ enough that the arm's reaction does not slow it. The arm is a planar spring-damp
 (x, y in the base frame, plus yaw) between its rest point on the base and the end
 effector, with the stiffness preset's values. The CMO is a rigid plate fixed to the
 end effector (11 kg, 1.37 m x 0.55 m); the participant's force and torque act at the
-handles. Joint-angle trackers are produced on request by solving the arm's
-constant-curvature model for the joint angles that put the end effector where the
-spring model has it, so the estimators see consistent poses.
+handles. Tracker poses are produced on request by solving the arm's
+constant-curvature model (with extensible bellows) for the joint angles and lengths,
+nearest the rest configuration, that put the end effector where the spring model has
+it (x, y, yaw, at the rest height; roll and pitch follow from the arm), so the Δp and
+joint-angle estimators see one consistent arm.
 
 ``ArmJointsSim`` - the six bellows coordinates as independent second-order systems
 with an unknown load torque, driven by chamber pressures; MRAC is tested on it.
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.config import ArmGeometry, JointSimParams, PlantParams, StiffnessPreset
-from gateway.kinematics.constant_curvature import arm_forward
+from gateway.kinematics.constant_curvature import arm_forward, joint_rotation, joint_transform_position
 from gateway.kinematics.frames import Pose, Twist2D, quat_from_yaw, quat_mul, tracker_pose_from_body, wrap_angle, yaw_of
 
 __all__ = ["ArmJointsSim", "PlanarPlant", "PlantState", "TrackerPoses"]
@@ -61,6 +63,7 @@ class TrackerPoses:
     joint_bases: tuple[Pose, ...]
     joint_tips: tuple[Pose, ...]
     q: np.ndarray  # the joint angles the poses were generated from (ground truth)
+    joint_lengths: np.ndarray  # and the bellows' arc lengths
 
 
 class PlanarPlant:
@@ -91,7 +94,9 @@ class PlanarPlant:
         self._force = (0.0, 0.0)
         self._torque = 0.0
         self._arm_force = (0.0, 0.0)
-        self._q_ik = self._q_rest.copy()
+        self._x_rest = np.concatenate([self._q_rest, np.ones(len(params.arm.joint_lengths))])
+        self._x_arm = self._x_rest.copy()
+        self._state = self._read()
 
     # ----------------------------------------------------------------- geometry
 
@@ -123,7 +128,8 @@ class PlanarPlant:
         for _ in range(n):
             self._substep(twist_cmd, h)
         self._t += dt
-        return self.state
+        self._state = self._read()
+        return self._state
 
     def _substep(self, cmd: Twist2D, h: float) -> None:
         p, k = self._p, self._preset
@@ -173,6 +179,9 @@ class PlanarPlant:
 
     @property
     def state(self) -> PlantState:
+        return self._state
+
+    def _read(self) -> PlantState:
         base = Pose.from_xy_yaw(self._xb, self._yb, self._psib)
         ex, ey = self._ee_xy()
         d_yaw = wrap_angle(self._psic - self._psib - self._rest_yaw)
@@ -198,9 +207,11 @@ class PlanarPlant:
         """Tracker readings for the current state (solves the arm's joint angles; not free, call when needed)."""
         st = self.state
         d = st.arm_displacement
-        target = np.array([float(self._rest.position[0]) + d[0], float(self._rest.position[1]) + d[1], self._rest_yaw + d[2]])
-        self._q_ik = _solve_planar_ik(self._q_ik, self._q_rest, target, self._p.arm)
-        frames = arm_forward(self._q_ik, self._p.arm)
+        rest = self._rest.position
+        target = np.array([float(rest[0]) + d[0], float(rest[1]) + d[1], float(rest[2]), self._rest_yaw + d[2]])
+        self._x_arm = _solve_arm(self._x_arm, self._x_rest, target, self._p.arm)
+        q, lengths = self._x_arm[:6], np.asarray(self._p.arm.joint_lengths) * self._x_arm[6:]
+        frames = arm_forward(q, self._p.arm, lengths)
         base = st.base_pose
         offsets = self._p.trackers
         return TrackerPoses(
@@ -208,37 +219,60 @@ class PlanarPlant:
             end_effector=tracker_pose_from_body(base * frames.end_effector, offsets.end_effector),
             joint_bases=tuple(base * f for f in frames.joint_bases),
             joint_tips=tuple(base * f for f in frames.joint_tips),
-            q=self._q_ik.copy(),
+            q=q.copy(),
+            joint_lengths=lengths,
         )
 
 
-def _planar_ee(q: np.ndarray, arm: ArmGeometry) -> np.ndarray:
-    ee = arm_forward(q, arm).end_effector
-    return np.array([ee.position[0], ee.position[1], yaw_of(ee.quaternion)])
+def _matrix(pose: Pose) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = pose.rotation
+    t[:3, 3] = pose.position
+    return t
 
 
-def _solve_planar_ik(q0: np.ndarray, q_rest: np.ndarray, target: np.ndarray, arm: ArmGeometry) -> np.ndarray:
-    """Joint angles putting the end effector at (x, y, yaw) in the base frame, nearest the rest pose.
+def _ee_features(x: np.ndarray, arm: ArmGeometry) -> np.ndarray:
+    """(x, y, z, yaw) of the end effector for x = (q (6), arc lengths / rest lengths (3)).
 
-    Newton steps on the 3 x 6 Jacobian with a null-space pull toward the rest angles,
-    warm-started from the previous solution; height, roll and pitch follow from the arm.
+    The same chain as ``arm_forward`` in 4 x 4 matrices: this runs inside the solver's
+    finite differences, where building Pose objects would dominate.
     """
-    q = q0.copy()
-    for _ in range(20):
-        f = _planar_ee(q, arm)
+    t = _matrix(arm.mount)
+    joint = np.eye(4)
+    for j, length in enumerate(arm.joint_lengths):
+        u, v = x[2 * j], x[2 * j + 1]
+        joint[:3, :3] = joint_rotation(u, v)
+        joint[:3, 3] = joint_transform_position(u, v, length * x[6 + j])
+        t = t @ joint
+        if j < len(arm.link_lengths):
+            t[:3, 3] += t[:3, 2] * arm.link_lengths[j]
+    t = t @ _matrix(arm.tip_to_ee)
+    return np.array([t[0, 3], t[1, 3], t[2, 3], math.atan2(t[1, 0], t[0, 0])])
+
+
+def _solve_arm(x0: np.ndarray, x_rest: np.ndarray, target: np.ndarray, arm: ArmGeometry) -> np.ndarray:
+    """Joint angles and bellows extensions that put the end effector at (x, y, z, yaw), nearest rest.
+
+    Minimum-norm Gauss-Newton: each step solves the linearised constraint for the point
+    nearest the rest configuration, x <- x_rest + J^+ (r - J (x_rest - x)); warm-started
+    from the previous solution it converges in a few steps. Roll and pitch follow.
+    """
+    x = x0.copy()
+    jac = np.empty((4, x.size))
+    for _ in range(30):
+        f = _ee_features(x, arm)
         r = target - f
-        r[2] = wrap_angle(r[2])
-        jac = np.empty((3, q.size))
-        for i in range(q.size):
-            dq = np.zeros(q.size)
-            dq[i] = 1e-7
-            jac[:, i] = (_planar_ee(q + dq, arm) - f) / 1e-7
-        pinv = np.linalg.pinv(jac)
-        pull = (np.eye(q.size) - pinv @ jac) @ (q_rest - q)
-        if np.max(np.abs(r)) < 1e-10 and np.max(np.abs(pull)) < 1e-8:
+        r[3] = wrap_angle(r[3])
+        for i in range(x.size):
+            dx = np.zeros(x.size)
+            dx[i] = 1e-7
+            jac[:, i] = (_ee_features(x + dx, arm) - f) / 1e-7
+        x_new = x_rest + np.linalg.pinv(jac) @ (r - jac @ (x_rest - x))
+        done = np.max(np.abs(x_new - x)) < 1e-7 and np.max(np.abs(r)) < 1e-9
+        x = x_new
+        if done:
             break
-        q = q + pinv @ r + 0.5 * pull
-    return q
+    return x
 
 
 class ArmJointsSim:
