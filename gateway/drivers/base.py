@@ -403,7 +403,7 @@ class TrackedPose:
 @dataclass(frozen=True, slots=True)
 class PoseReading:
     t_ns: int
-    poses: Mapping[str, TrackedPose]  # only trackers currently seen
+    poses: Mapping[str, TrackedPose]  # last known pose of each tracker seen so far (see its t_ns)
     faults: tuple[Fault, ...]
 
     @property
