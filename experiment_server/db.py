@@ -112,7 +112,8 @@ CREATE TABLE IF NOT EXISTS trials (
     ended_ns            INTEGER,
     ended_utc           TEXT,
     goal_x REAL NOT NULL, goal_y REAL NOT NULL, goal_yaw REAL NOT NULL,
-    start_x REAL, start_y REAL, start_yaw REAL,     -- CMO at go (NULL if no pose had arrived)
+    start_x REAL NOT NULL, start_y REAL NOT NULL,   -- planned start: the previous goal (the centre first)
+    go_cmo_x REAL, go_cmo_y REAL, go_cmo_yaw REAL,  -- measured CMO at go (NULL if no pose had arrived)
     path_length_m       REAL,
     UNIQUE (session_id, set_index, task_index, attempt)
 );
@@ -393,13 +394,13 @@ class StudyDb:
         elif isinstance(rec, TrialStart):
             plan = tx.execute("SELECT counts_for_analysis FROM plans WHERE session_id = ? AND set_index = ?",
                               (sid, rec.set_index)).fetchone()
-            start = rec.start or (None, None, None)
+            cmo = rec.cmo_at_go or (None, None, None)
             tx.execute(
                 "INSERT INTO trials (session_id, set_index, task_index, task, attempt, condition, "
-                "counts_for_analysis, status, go_ns, go_utc, goal_x, goal_y, goal_yaw, start_x, start_y, start_yaw) "
-                "VALUES (?,?,?,?,?,?,?,'running',?,?,?,?,?,?,?,?)",
+                "counts_for_analysis, status, go_ns, go_utc, goal_x, goal_y, goal_yaw, start_x, start_y, "
+                "go_cmo_x, go_cmo_y, go_cmo_yaw) VALUES (?,?,?,?,?,?,?,'running',?,?,?,?,?,?,?,?,?,?)",
                 (sid, rec.set_index, rec.task_index, rec.task, rec.attempt, rec.condition,
-                 int(plan["counts_for_analysis"]), rec.go_ns, utc, *rec.goal, *start))
+                 int(plan["counts_for_analysis"]), rec.go_ns, utc, *rec.goal, *rec.planned_start, *cmo))
         elif isinstance(rec, TrialEnd):
             cur = tx.execute(
                 "UPDATE trials SET status = ?, abort_reason = ?, completed_ns = ?, confirmed_ns = ?, ended_ns = ?, "

@@ -135,7 +135,8 @@ class TrialStart:
     condition: str
     go_ns: int
     goal: tuple[float, float, float]
-    start: tuple[float, float, float] | None
+    planned_start: tuple[float, float]  # the previous goal; the workspace origin for the first task
+    cmo_at_go: tuple[float, float, float] | None  # the latest CMO pose at go, if any
 
 
 @dataclass(frozen=True)
@@ -236,7 +237,8 @@ class Refused(Exception):
 
 @dataclass(frozen=True)
 class Row:
-    """(state, event) -> target. `target` "=" stays; `state` "*" matches every state but ended."""
+    """(state, event) -> target. `target` "=" stays; `state` "*" stands for every state but ended
+    that has no row of its own for the event."""
 
     state: str
     event: str
@@ -251,11 +253,13 @@ TABLE: tuple[Row, ...] = (
     Row("familiarization_setup", "gateway_ack", "familiarization", guard="condition_applied"),
     Row("familiarization_setup", "gateway_ack", "=", guard="condition_refused", actions=("retry_later",)),
     Row("familiarization_setup", "timer", "=", guard="retry_due", actions=("send_condition",)),
+    Row("familiarization_setup", "gateway_ack", "=", actions=("record_ack",)),
     Row("familiarization", "end_familiarization", "applying_condition", actions=("first_set",)),
     Row("familiarization", "timer", "applying_condition", guard="familiarization_over", actions=("first_set",)),
     Row("applying_condition", "gateway_ack", "support_removal", guard="condition_applied"),
     Row("applying_condition", "gateway_ack", "=", guard="condition_refused", actions=("retry_later",)),
     Row("applying_condition", "timer", "=", guard="retry_due", actions=("send_condition",)),
+    Row("applying_condition", "gateway_ack", "=", actions=("record_ack",)),
     Row("support_removal", "confirm_support_removed", "task_pause", guard="participant_ready", actions=("first_task",)),
     Row("task_pause", "timer", "task_go", guard="pause_over"),
     Row("task_go", "task_completed", "task_pause", guard="more_tasks", actions=("complete_trial", "next_task")),
@@ -306,11 +310,11 @@ _GUARD_LABELS = {
 
 
 def _rows_for(state: str, event: str) -> list[Row]:
-    """Rows for (state, event): the state's own rows first, then the wildcard ones."""
+    """Rows for (state, event): the state's own rows if it has any (tried in order), else the wildcard ones."""
     own = [r for r in TABLE if r.state == state and r.event == event]
-    if state == "ended":
+    if own or state == "ended":
         return own
-    return own + [r for r in TABLE if r.state == "*" and r.event == event]
+    return [r for r in TABLE if r.state == "*" and r.event == event]
 
 
 def state_diagram() -> str:
@@ -322,7 +326,9 @@ def state_diagram() -> str:
         "that this file matches the table. Regenerate with",
         "`.venv/bin/python -m experiment_server.session > docs/session-states.md`.",
         "",
-        "Rows with state `*` apply in every state but `ended`; a target `=` stays in the state.",
+        "Rows with state `*` apply in every state but `ended` that has no row of its own for the",
+        "event; a state's own rows are tried in order (the first whose guard holds wins); a target",
+        "`=` stays in the state.",
         "While the session is paused only `resume`, `note`, `end_early`, `gateway`, answers and",
         "peer events are taken, and the phase timers are frozen.",
         "",
@@ -360,6 +366,7 @@ def _new_context() -> dict[str, Any]:
         "tlx_weights": None,      # weights from the first set's pairwise comparisons (first_set)
         "consent_given": False,
         "completed_trials": 0,
+        "prompt_seq": 0,          # numbers every prompt shown, so a prompt shown again is a new one
         "ended_status": None,
         "headset_connected": False,
         "gateway_ready": False,
@@ -583,7 +590,8 @@ class Engine:
         elif state in ("pre_survey", "post_survey"):
             qid = "pre" if state == "pre_survey" else "post"
             q = self.study.questionnaire(qid)
-            out.actions.append(Publish("survey_prompt", {"prompt_id": f"{qid}-survey", "questionnaire": qid,
+            ctx["prompt_seq"] += 1
+            out.actions.append(Publish("survey_prompt", {"prompt_id": f"{qid}-{ctx['prompt_seq']}", "questionnaire": qid,
                                                          "items": [i.to_payload() for i in q.items]}))
             say(f"Please answer the {q.title.lower()}.")
         elif state == "familiarization_setup":
@@ -611,10 +619,11 @@ class Engine:
             out.actions.append(Publish("task_goal", _goal_payload(None, None, ctx)))
             say("Set complete. Please hold still while the support is put back.")
         elif state == "tlx":
+            ctx["prompt_seq"] += 1
             p = self._prompt_for(ctx)
             assert p is not None
             out.actions.append(Publish("tlx_prompt", {
-                "prompt_id": f"tlx-{ctx['set_index']}", "set_index": ctx["set_index"],
+                "prompt_id": f"tlx-{ctx['set_index']}-{ctx['prompt_seq']}", "set_index": ctx["set_index"],
                 "subscales": [{"id": s, "label": tlx_scoring.LABELS[s], "question": TLX_QUESTIONS[s],
                                "anchor_low": tlx_scoring.ANCHORS[s][0], "anchor_high": tlx_scoring.ANCHORS[s][1]}
                               for s in tlx_scoring.SUBSCALES],
@@ -648,8 +657,13 @@ class Engine:
         goal = (task.goal.x, task.goal.y, task.goal.yaw)
         ctx["trial"] = {"set_index": s.set_index, "task_index": task.task_index, "task": task.task,
                         "attempt": attempt, "go_ns": now_ns, "goal": list(goal)}
+        if task.task_index == 0:
+            planned = (self.study.origin_x, self.study.origin_y)
+        else:
+            prev = s.tasks[task.task_index - 1].goal
+            planned = (prev.x, prev.y)
         out.records.append(TrialStart(s.set_index, task.task_index, task.task, attempt, s.condition, now_ns, goal,
-                                      self._last_cmo))
+                                      planned, self._last_cmo))
 
     def _tlx_weighted(self, ctx: dict[str, Any]) -> bool:
         w = self.study.tlx_weighting

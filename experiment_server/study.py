@@ -131,7 +131,7 @@ class CompletionRule:
 @dataclass(frozen=True)
 class Study:
     """A validated study. Durations are in seconds of the study as written; `time_scale`
-    multiplies every wait the server makes (pause, familiarization limit, dwell), so tests and
+    multiplies the waits of the procedure (pause, familiarization limit, dwell), so tests and
     the demo can run a whole session fast without a different study file."""
 
     name: str
@@ -199,7 +199,8 @@ class Study:
 
     @property
     def retry_s(self) -> float:
-        return self.condition_retry_s * self.time_scale
+        """Not scaled: it waits on the gateway (its ack, the base stopping), not on the study's clock."""
+        return self.condition_retry_s
 
 
 # ------------------------------------------------------------------------- YAML with lines

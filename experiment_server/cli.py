@@ -1,0 +1,314 @@
+"""`comanip serve`, `comanip session`, `comanip participant` and `comanip export`.
+
+One module serves the four commands: `configure(parser)` picks the command by the name the
+`comanip` dispatcher put in `parser.prog` ("comanip serve", ...). Every error a user can cause
+(a bad study file, an unknown session or participant, a bad script, a port in use) is one line
+on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from experiment_server.db import DbError
+from experiment_server.participants import ParticipantError, check_participant_id, new_participant_id, withdraw
+from experiment_server.sessions import (OpenSession, SessionError, SessionLock, create_session, open_db,
+                                        open_session, utc_now)
+from experiment_server.study import StudyError, load_study
+
+COMMAND_NAMES = ("serve", "session", "participant", "export")
+DEFAULT_DATA = Path("data")
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _command(parser: argparse.ArgumentParser) -> str:
+    name = parser.prog.split()[-1]
+    if name not in COMMAND_NAMES:
+        raise ValueError(f"experiment_server.cli serves {COMMAND_NAMES}, not {name!r}")
+    return name
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    name = _command(parser)
+    parser.set_defaults(command=name)
+    if name == "serve":
+        _serve_options(parser, session_positional=False)
+    elif name == "session":
+        sub = parser.add_subparsers(dest="action", required=True)
+        p = sub.add_parser("new", help="make a session (and its plan) for a participant")
+        p.add_argument("--study", type=Path, required=True, help="the study file (YAML)")
+        _data_option(p)
+        p.add_argument("--participant", required=True, help="participant id (from `comanip participant new`)")
+        p.add_argument("--time-scale", type=float, default=1.0,
+                       help="multiply the procedure's waits (pause, familiarization, dwell); tests and demos")
+        p = sub.add_parser("resume", help="run an interrupted session again (same as serve --session ID)")
+        _serve_options(p, session_positional=True)
+        p = sub.add_parser("list", help="list the sessions")
+        _data_option(p)
+    elif name == "participant":
+        sub = parser.add_subparsers(dest="action", required=True)
+        p = sub.add_parser("new", help="make a pseudonymous participant id")
+        p.add_argument("--study", type=Path, required=True, help="the study file (YAML)")
+        _data_option(p)
+        p = sub.add_parser("list", help="list the participants")
+        _data_option(p)
+        p = sub.add_parser("withdraw", help="remove a participant's data (all sessions, all files)")
+        p.add_argument("participant_id")
+        _data_option(p)
+        p.add_argument("--yes", action="store_true", help="do not ask for confirmation")
+    else:
+        parser.add_argument("out", type=Path, help="folder for trials.csv, tlx.csv, survey_answers.csv, ...")
+        _data_option(parser)
+        parser.add_argument("--session", action="append", help="only this session (repeatable)")
+
+
+def _data_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="data directory (default: ./data)")
+
+
+def _serve_options(p: argparse.ArgumentParser, *, session_positional: bool) -> None:
+    if session_positional:
+        p.add_argument("session", help="the session id")
+        p.add_argument("--study", type=Path, help="the study file; must be the one the session began with")
+    else:
+        p.add_argument("--study", type=Path, help="the study file (YAML); not needed with --session")
+        who = p.add_mutually_exclusive_group()
+        who.add_argument("--session", help="run (resume) this existing session")
+        who.add_argument("--participant", help="start a new session for this participant")
+    _data_option(p)
+    p.add_argument("--time-scale", type=float, help="multiply the procedure's waits (new sessions; default 1)")
+    p.add_argument("--script", type=Path, help="run non-interactively, driven by this operator script")
+    p.add_argument("--host", default="127.0.0.1", help="where the headset link binds (default 127.0.0.1)")
+    p.add_argument("--headset-stream-port", type=int, default=5560)
+    p.add_argument("--headset-request-port", type=int, default=5561)
+    p.add_argument("--keys-dir", type=Path, help="CURVE keys for the headset link (needed off loopback)")
+    p.add_argument("--gateway", default="127.0.0.1", help="the gateway's host (default 127.0.0.1)")
+    p.add_argument("--gateway-command-port", type=int, default=5571)
+    p.add_argument("--gateway-state-port", type=int, default=5570)
+    p.add_argument("--gateway-keys", nargs=2, type=Path, metavar=("SECRET_FILE", "GATEWAY_PUBLIC_FILE"),
+                   help="CURVE keys for the gateway link (needed off loopback)")
+    p.add_argument("--no-record", action="store_true", help="do not write the MCAP/rerun recording")
+    p.add_argument("--live", action="store_true", help="also stream the recording to a rerun viewer")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        if args.command == "serve":
+            return _serve(args)
+        if args.command == "session":
+            return {"new": _session_new, "resume": _serve, "list": _session_list}[args.action](args)
+        if args.command == "participant":
+            return {"new": _participant_new, "list": _participant_list, "withdraw": _participant_withdraw}[args.action](args)
+        return _export(args)
+    except (CliError, StudyError, SessionError, DbError, ParticipantError, OSError, ValueError) as exc:
+        print(f"comanip {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+# -- participants --------------------------------------------------------------------------
+
+
+def _participant_new(args: argparse.Namespace) -> int:
+    study = load_study(args.study)
+    with open_db(args.data) as db:
+        db.bind_study(study.name)
+        pid = new_participant_id()
+        while db.participant(pid) is not None:
+            pid = new_participant_id()
+        index = db.add_participant(pid, study.name, utc_now())
+    print(f"{pid}  (enrolment index {index}; keep any link to a person outside this data directory)")
+    return 0
+
+
+def _participant_list(args: argparse.Namespace) -> int:
+    with open_db(args.data, create=False) as db:
+        rows = db.participants()
+        print(f"{'participant':<10} {'index':>5} {'sessions':>8}  consent")
+        for r in rows:
+            print(f"{r['participant_id']:<10} {r['enrolment_index']:>5} {r['sessions']:>8}  {r['consent'] or '-'}")
+        print(f"{len(rows)} participant(s)")
+    return 0
+
+
+def _participant_withdraw(args: argparse.Namespace) -> int:
+    pid = check_participant_id(args.participant_id)
+    with open_db(args.data, create=False) as db:
+        if db.participant(pid) is None:
+            raise CliError(f"no participant {pid} in {db.path}")
+        if not args.yes:
+            sessions = [r["session_id"] for r in db.sessions(pid)]
+            print(f"this removes participant {pid} and sessions {', '.join(sessions) or '(none)'}: every answer, "
+                  "trial, recording and table. It cannot be undone.")
+            if not sys.stdin.isatty():
+                raise CliError("confirmation needed: run again with --yes")
+            if input(f"type {pid} to confirm: ").strip().upper() != pid:
+                print("not confirmed; nothing removed")
+                return 1
+        print(withdraw(db, args.data, pid).summary())
+    return 0
+
+
+# -- sessions ------------------------------------------------------------------------------
+
+
+def _session_new(args: argparse.Namespace) -> int:
+    study = load_study(args.study).scaled(args.time_scale)
+    pid = check_participant_id(args.participant)
+    with open_db(args.data) as db:
+        s = create_session(db, args.data, study, pid)
+    print(s.session_id)
+    return 0
+
+
+def _session_list(args: argparse.Namespace) -> int:
+    with open_db(args.data, create=False) as db:
+        rows = db.sessions()
+        print(f"{'session':<16} {'participant':<10} {'status':<12} {'state':<22} {'tasks':>5} {'tlx':>3}  updated")
+        for r in rows:
+            print(f"{r['session_id']:<16} {r['participant_id']:<10} {r['status']:<12} {r['state']:<22} "
+                  f"{r['completed_trials']:>5} {r['tlx']:>3}  {r['updated_utc']}")
+        print(f"{len(rows)} session(s)")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from experiment_server.export import export_tables
+
+    with open_db(args.data, create=False) as db:
+        if args.session:
+            for sid in args.session:
+                if db.session(sid) is None:
+                    raise CliError(f"no session {sid} in {db.path}")
+        counts = export_tables(db, args.out, args.session)
+    for name, n in counts.items():
+        print(f"{args.out / name}: {n} row(s)")
+    return 0
+
+
+# -- serve ---------------------------------------------------------------------------------
+
+
+def _open_for_serving(args: argparse.Namespace, db: Any) -> OpenSession:
+    study = load_study(args.study) if args.study else None
+    session_id = getattr(args, "session", None)
+    if session_id:
+        return open_session(db, args.data, session_id, study=study, time_scale=args.time_scale)
+    if study is None:
+        raise CliError("give --study FILE for a new session, or --session ID to resume one")
+    study = study.scaled(args.time_scale or 1.0)
+    if args.participant:
+        pid = check_participant_id(args.participant)
+    else:
+        db.bind_study(study.name)
+        pid = new_participant_id()
+        while db.participant(pid) is not None:
+            pid = new_participant_id()
+        db.add_participant(pid, study.name, utc_now())
+    return create_session(db, args.data, study, pid)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from experiment_server.console import InteractiveConsole, ScriptedOperator, load_script, run_session
+    from experiment_server.gateway_link import GatewayLink
+    from experiment_server.runner import NullRecorder, Runner, gateway_tap, headset_tap
+    from protocols.transport import CurveClientKeys
+    from unity_bridge.config import ConfigError, HeadsetLinkConfig
+    from unity_bridge.server import HeadsetLink
+
+    rules = load_script(args.script) if args.script else None  # a bad script changes nothing
+    try:
+        link_config = HeadsetLinkConfig(host=args.host, stream_port=args.headset_stream_port,
+                                        request_port=args.headset_request_port, keys_dir=args.keys_dir)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    gateway_keys = CurveClientKeys.load(*args.gateway_keys) if args.gateway_keys else None
+    if gateway_keys is None and not _loopback(args.gateway):
+        raise CliError(f"the gateway at {args.gateway} is off loopback: give --gateway-keys (CURVE)")
+    db = open_db(args.data)
+    session = _open_for_serving(args, db)
+    lock = SessionLock(session.folder)
+    if not lock.acquire():
+        raise CliError(f"session {session.session_id} is already being run by process {lock.holder()}")
+    out = print
+    out(f"session {session.session_id} participant {session.participant_id} "
+        f"({'resuming at ' + session.row.state if session.row.steps else 'new'}); data in {args.data}")
+    recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live)
+    try:
+        headset = HeadsetLink(link_config, tap=headset_tap(recorder))
+    except (ConfigError, OSError) as exc:
+        recorder.close()
+        raise CliError(f"headset link: {exc}") from None
+    gateway = GatewayLink(args.gateway, args.gateway_command_port, args.gateway_state_port, keys=gateway_keys,
+                          tap=gateway_tap(recorder))
+    out(f"headset link: stream {args.host}:{headset.stream_port}, requests {args.host}:{headset.request_port}; "
+        f"gateway {args.gateway}:{args.gateway_command_port} (state :{args.gateway_state_port})")
+    runner = Runner(session, db, headset, gateway, recorder=recorder)
+    operator = (ScriptedOperator(rules, out=out) if rules is not None else InteractiveConsole(out=out))
+    stopping = {"flag": False}
+
+    def on_term(signum: int, frame: Any) -> None:
+        stopping["flag"] = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        code = run_session(runner, operator, should_stop=lambda: stopping["flag"])
+    except KeyboardInterrupt:
+        code = 130
+    finally:
+        runner.close()
+        lock.release()
+        db.close()
+    row = open_db(args.data).session(session.session_id)
+    if row is not None:
+        out(f"session {session.session_id}: {row.status}, state {row.state}; tables in {session.folder / 'tables'}")
+    return code
+
+
+def _loopback(host: str) -> bool:
+    from protocols.links import is_loopback_host
+
+    return is_loopback_host(host)
+
+
+def _recorder(session: OpenSession, *, live: bool) -> Any:
+    """The MCAP + rerun recorder (experiment_server.recording) behind the runner's hooks."""
+    from experiment_server.recording import SessionRecorder
+    from experiment_server.recording.manifest import build_manifest, write_manifest
+    from experiment_server.runner import NullRecorder
+
+    study_copy = session.folder / "study.yaml"
+    if not study_copy.exists():
+        study_copy.write_text(session.row.study_text, encoding="utf-8")
+
+    class _Hooks(NullRecorder):
+        def __init__(self) -> None:
+            self.rec = SessionRecorder(session.folder, session_id=session.session_id, live=live)
+            self.offsets: dict[str, dict[str, int]] = {}
+            self._manifest()
+
+        def _manifest(self) -> None:
+            write_manifest(session.folder, build_manifest(
+                session_id=session.session_id, participant_id=session.participant_id, study_path=study_copy,
+                seeds={"study_seed": session.study.seed, "plan_seed": session.row.plan_seed},
+                hosts={"experiment_server": "operator-pc"}, clock_offsets=self.offsets,
+                extra={"time_scale": session.row.time_scale}))
+
+        def on_message(self, link: str, direction: str, message: Any, peer: str | None) -> None:
+            self.rec.record(link, message, direction=direction, peer=peer)  # type: ignore[arg-type]
+
+        def on_clock_offset(self, peer: str, offset_ns: int) -> None:
+            self.rec.set_peer_offset(peer, offset_ns)
+            self.offsets[peer] = {"offset_ns": offset_ns}
+
+        def close(self) -> None:
+            self.rec.close()
+            self._manifest()
+
+    return _Hooks()

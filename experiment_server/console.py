@@ -1,0 +1,403 @@
+"""The operator console: an interactive terminal, or a script of operator actions.
+
+Both are *operators*: `poll(view)` returns the actions to take now, given the runner's view.
+`run_session` is the loop both share: step the runner, take the operator's actions, and stop
+on `quit` (or, for a script, when the session has ended).
+
+Interactive (`InteractiveConsole`): a line-based terminal. It prints the session state whenever
+it changes (state, set, task, pause, headset and robot health) and takes commands; `help` lists
+them. TLX and survey answers given on paper or a tablet are typed with `tlx` and `survey`, which
+ask one value per line and check each against its scale before anything is sent.
+
+Scripted (`ScriptedOperator`, `load_script`): a YAML/JSON list of rules, used by tests and the
+demo. A rule fires its action when its condition holds, `after_s` seconds after that situation
+began, at most once per situation (if the action is refused it may fire again `retry_s` later).
+Because rules look at the session and not at a position in a list, the same script drives a
+session that was killed and resumed::
+
+    - {when: {gateway: ESTOP}, do: gateway, args: {command: clear_estop}}
+    - {when: {gateway: DISARMED}, do: gateway, args: {command: arm}}
+    - {when: {state: consent}, do: consent}
+    - {when: {state: familiarization}, after_s: 0.2, do: end_familiarization}
+    - {when: {state: support_removal}, do: confirm_support_removed}
+    - {when: {state: support_return}, do: confirm_support_returned}
+    - {when: {paused: true}, do: resume}
+    - {when: {state: task_go, set_index: 0, task_index: 2, attempt: 1}, after_s: 0.05, do: abort_task}
+    - {when: {state: ended}, do: quit}
+
+Condition keys: state (a name or a list), paused, set_index, task_index, attempt, task,
+gateway (supervisor state), robot_ready, headset (connected: true/false), prompt (survey/tlx).
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import yaml
+
+from experiment_server.runner import TYPED_ACTIONS, Runner, RunnerView, UnknownAction
+from experiment_server.session import GATEWAY_OPERATOR_COMMANDS, OPERATOR_ACTIONS, Step
+from experiment_server.tlx import SUBSCALES
+
+__all__ = ["InteractiveConsole", "ScriptError", "ScriptedOperator", "load_script", "run_session"]
+
+SCRIPT_ACTIONS = (*OPERATOR_ACTIONS, *TYPED_ACTIONS, "quit")
+_WHEN_KEYS = {"state", "paused", "set_index", "task_index", "attempt", "task", "gateway", "robot_ready",
+              "headset", "prompt"}
+
+
+class ScriptError(ValueError):
+    """A bad operator script; the message names the file, the rule and the field."""
+
+
+# ----------------------------------------------------------------------------------- script
+
+
+@dataclass
+class Rule:
+    when: Mapping[str, Any]
+    do: str
+    args: Mapping[str, Any]
+    after_s: float = 0.0
+    retry_s: float = 1.0
+    once: bool = False
+    fired: int = 0
+    _situation: tuple[Any, ...] | None = field(default=None, repr=False)
+    _since: float = 0.0
+    _done_for: tuple[Any, ...] | None = field(default=None, repr=False)
+    _next_try: float = 0.0
+
+    def matches(self, view: RunnerView) -> bool:
+        values = {
+            "state": view.state, "paused": view.paused, "set_index": view.set_index,
+            "task_index": view.task_index, "attempt": view.attempt, "task": view.task,
+            "gateway": view.gateway.supervisor, "robot_ready": view.gateway.ready,
+            "headset": bool(view.headsets), "prompt": None if view.prompt is None else view.prompt["kind"],
+        }
+        for key, want in self.when.items():
+            got = values[key]
+            if isinstance(want, list):
+                if got not in want:
+                    return False
+            elif got != want:
+                return False
+        return True
+
+
+def _situation(view: RunnerView) -> tuple[Any, ...]:
+    return (view.state, view.paused, view.set_index, view.task_index, view.attempt, view.gateway.supervisor,
+            bool(view.headsets))
+
+
+def load_script(path: str | Path) -> list[Rule]:
+    """Read and check an operator script; every problem is a ScriptError naming the rule."""
+    p = Path(path)
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ScriptError(f"{p}: cannot read the script: {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        raise ScriptError(f"{p}: not valid YAML/JSON: {exc}") from None
+    return parse_script(data, str(p))
+
+
+def parse_script(data: Any, source: str = "<script>") -> list[Rule]:
+    if not isinstance(data, list) or not data:
+        raise ScriptError(f"{source}: expected a non-empty list of rules")
+    rules = []
+    for i, raw in enumerate(data):
+        where = f"{source}: rule [{i}]"
+        if not isinstance(raw, Mapping):
+            raise ScriptError(f"{where}: must be a mapping with when and do")
+        unknown = sorted(set(raw) - {"when", "do", "args", "after_s", "retry_s", "once"})
+        if unknown:
+            raise ScriptError(f"{where}: unknown field(s) {unknown}")
+        when = raw.get("when", {})
+        if not isinstance(when, Mapping):
+            raise ScriptError(f"{where}.when: must be a mapping")
+        bad = sorted(set(when) - _WHEN_KEYS)
+        if bad:
+            raise ScriptError(f"{where}.when: unknown condition(s) {bad} (known: {', '.join(sorted(_WHEN_KEYS))})")
+        do = raw.get("do")
+        if do not in SCRIPT_ACTIONS:
+            raise ScriptError(f"{where}.do: unknown operator action {do!r} (known: {', '.join(SCRIPT_ACTIONS)})")
+        args = raw.get("args", {})
+        if not isinstance(args, Mapping):
+            raise ScriptError(f"{where}.args: must be a mapping")
+        if do == "gateway" and args.get("command") not in GATEWAY_OPERATOR_COMMANDS:
+            raise ScriptError(f"{where}.args.command: one of {', '.join(GATEWAY_OPERATOR_COMMANDS)}")
+        nums = {}
+        for key, default in (("after_s", 0.0), ("retry_s", 1.0)):
+            v = raw.get(key, default)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+                raise ScriptError(f"{where}.{key}: must be a number >= 0, got {v!r}")
+            nums[key] = float(v)
+        once = raw.get("once", False)
+        if not isinstance(once, bool):
+            raise ScriptError(f"{where}.once: must be true or false")
+        rules.append(Rule(dict(when), do, dict(args), nums["after_s"], nums["retry_s"], once))
+    return rules
+
+
+class ScriptedOperator:
+    """Fires the rules of a script against the runner's view (see the module docstring)."""
+
+    exits_when_ended = True
+
+    def __init__(self, rules: Sequence[Rule], *, clock: Callable[[], float] = time.monotonic,
+                 out: Callable[[str], None] | None = None) -> None:
+        self.rules = list(rules)
+        self._clock = clock
+        self._out = out
+        self._last: Rule | None = None
+
+    def poll(self, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
+        now = self._clock()
+        sit = _situation(view)
+        for rule in self.rules:
+            if rule.once and rule.fired:
+                continue
+            if not rule.matches(view):
+                rule._situation = None
+                continue
+            if rule._situation != sit:
+                rule._situation, rule._since = sit, now
+            if rule._done_for == sit or now - rule._since < rule.after_s or now < rule._next_try:
+                continue
+            rule._done_for = sit
+            rule.fired += 1
+            self._last = rule
+            return [(rule.do, dict(rule.args))]  # one action per turn: the next rule sees its effect
+        return []
+
+    def result(self, action: str, step: Step) -> None:
+        if self._out is not None:
+            self._out(f"script: {action}: {'ok' if step.accepted else 'refused: ' + step.reason}")
+        if not step.accepted and self._last is not None:
+            self._last._done_for = None  # may fire again after retry_s
+            self._last._next_try = self._clock() + self._last.retry_s
+
+    def report(self, text: str) -> None:
+        if self._out is not None:
+            self._out(f"script: {text}")
+
+
+# ------------------------------------------------------------------------------ interactive
+
+HELP = """\
+commands (arguments in CAPITALS):
+  status                  show the session now
+  consent                 record consent (the form version of the study file, the time)
+  end-familiarization     end the familiarization (also ends by itself at the limit)
+  removed                 the support under the CMO is removed (starts the set's tasks)
+  returned                the support is back under the CMO (then the TLX)
+  pause | resume          pause the session (a running task is aborted and redone) / go on
+  abort [REASON]          abort the running task; it is run again as a new attempt
+  note TEXT               add a note to the journal
+  end yes                 end the session early
+  gateway COMMAND         arm | disarm | estop | clear_estop | zero | mrac_settle | mrac_freeze
+  tlx                     type the participant's NASA-TLX for this set (asks each value)
+  survey                  type the participant's survey answers (asks each item)
+  help | quit"""
+
+_ALIASES = {"removed": "confirm_support_removed", "support-removed": "confirm_support_removed",
+            "returned": "confirm_support_returned", "support-returned": "confirm_support_returned",
+            "end-familiarization": "end_familiarization", "abort": "abort_task"}
+
+
+@dataclass
+class _Form:
+    """Questions asked one per line: (key, text, lo, hi, step); `finish` builds the action."""
+
+    questions: list[tuple[str, str, int, int, int]]
+    finish: Callable[[dict[str, int]], tuple[str, dict[str, Any]]]
+    got: dict[str, int] = field(default_factory=dict)
+
+
+class InteractiveConsole:
+    """Reads commands from a terminal on a thread (the loop never waits for typing)."""
+
+    exits_when_ended = False
+
+    def __init__(self, stream: TextIO = sys.stdin, out: Callable[[str], None] = print) -> None:
+        self._lines: queue.Queue[str | None] = queue.Queue()
+        self._out = out
+        self._form: _Form | None = None
+        self._shown: tuple[Any, ...] | None = None
+        threading.Thread(target=self._read, args=(stream,), daemon=True, name="console-input").start()
+
+    def _read(self, stream: TextIO) -> None:
+        for line in stream:
+            self._lines.put(line.rstrip("\n"))
+        self._lines.put(None)
+
+    def poll(self, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
+        shown = (view.state, view.paused, view.set_index, view.task_index, view.attempt, view.headsets,
+                 view.gateway.supervisor, view.gateway.ready)
+        if shown != self._shown:
+            self._shown = shown
+            self._out(format_view(view))
+        try:
+            line = self._lines.get_nowait()
+        except queue.Empty:
+            return []
+        if line is None:
+            return [("quit", {})]  # end of input
+        return self._command(line.strip(), view)
+
+    def _command(self, line: str, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
+        if self._form is not None:
+            return self._answer(line)
+        if not line:
+            return []
+        word, _, rest = line.partition(" ")
+        word = word.lower()
+        rest = rest.strip()
+        if word == "help":
+            self._out(HELP)
+        elif word == "status":
+            self._out(format_view(view))
+        elif word == "quit":
+            return [("quit", {})]
+        elif word == "note":
+            return [("note", {"text": rest})]
+        elif word in ("abort", "abort_task"):
+            return [("abort_task", {"reason": rest} if rest else {})]
+        elif word in ("end", "end_early"):
+            if rest != "yes":
+                self._out("to end the session early type: end yes")
+                return []
+            return [("end_early", {})]
+        elif word == "gateway":
+            cmd = rest.replace("-", "_")
+            if cmd not in GATEWAY_OPERATOR_COMMANDS:
+                self._out(f"gateway needs one of: {', '.join(GATEWAY_OPERATOR_COMMANDS)}")
+                return []
+            return [("gateway", {"command": cmd})]
+        elif word == "tlx":
+            self._start_tlx(view)
+        elif word == "survey":
+            self._start_survey(view)
+        else:
+            action = _ALIASES.get(word, word.replace("-", "_"))
+            if action not in OPERATOR_ACTIONS or action in ("gateway", "note"):
+                self._out(f"unknown command {word!r}; type help")
+                return []
+            return [(action, {})]
+        return []
+
+    def _start_tlx(self, view: RunnerView) -> None:
+        p = view.prompt
+        if p is None or p["kind"] != "tlx":
+            self._out("the session is not waiting for a TLX now")
+            return
+        qs = [(s, f"{s} (0 .. 100, steps of 5)", 0, 100, 5) for s in SUBSCALES]
+        pairs = [tuple(pair) for pair in p["pairs"]]
+        qs += [(f"pair{i}", f"which contributed more: 1 = {a}, 2 = {b}", 1, 2, 1) for i, (a, b) in enumerate(pairs)]
+
+        def finish(got: dict[str, int]) -> tuple[str, dict[str, Any]]:
+            return ("tlx", {"set_index": p["set_index"], "ratings": {s: got[s] for s in SUBSCALES},
+                            "pairwise_choices": [pair[got[f"pair{i}"] - 1] for i, pair in enumerate(pairs)]})
+        self._begin(_Form(qs, finish), f"NASA-TLX of set {p['set_index']}")
+
+    def _start_survey(self, view: RunnerView) -> None:
+        p = view.prompt
+        if p is None or p["kind"] != "survey":
+            self._out("the session is not waiting for a survey now")
+            return
+        qs = []
+        for item in p["items"]:
+            lo, hi = (1, 7) if item["scale"] == "semantic_differential_7" else (1, 5)
+            qs.append((item["id"], f"{item['text']} [{lo} = {item['anchor_low']} .. {hi} = {item['anchor_high']}]",
+                       lo, hi, 1))
+
+        def finish(got: dict[str, int]) -> tuple[str, dict[str, Any]]:
+            return ("survey", {"questionnaire": p["questionnaire"], "answers": dict(got)})
+        self._begin(_Form(qs, finish), f"{p['questionnaire']} survey")
+
+    def _begin(self, form: _Form, title: str) -> None:
+        self._form = form
+        self._out(f"--- {title}: one value per line ('cancel' to stop)")
+        self._out(form.questions[0][1])
+
+    def _answer(self, line: str) -> list[tuple[str, dict[str, Any]]]:
+        form = self._form
+        assert form is not None
+        if line.lower() == "cancel":
+            self._form = None
+            self._out("cancelled; nothing was sent")
+            return []
+        key, text, lo, hi, step = form.questions[len(form.got)]
+        try:
+            value = int(line)
+            if not lo <= value <= hi or (value - lo) % step:
+                raise ValueError
+        except ValueError:
+            self._out(f"  {line!r} is not one of {lo}..{hi} in steps of {step}; again:")
+            self._out(text)
+            return []
+        form.got[key] = value
+        if len(form.got) < len(form.questions):
+            self._out(form.questions[len(form.got)][1])
+            return []
+        self._form = None
+        return [form.finish(form.got)]
+
+    def result(self, action: str, step: Step) -> None:
+        self._out(f"{action}: ok" if step.accepted else f"{action}: refused: {step.reason}")
+
+    def report(self, text: str) -> None:
+        self._out(text)
+
+
+def format_view(v: RunnerView) -> str:
+    where = v.state + (" (PAUSED: " + v.pause_reason + ")" if v.paused else "")
+    parts = [f"[{v.session_id} {v.participant_id}] {where}"]
+    if v.set_index is not None:
+        parts.append(f"set {v.set_index + 1}/{v.n_sets} ({v.condition})")
+    if v.task_index is not None:
+        parts.append(f"task {v.task_index + 1}/{v.n_tasks} {v.task or ''}"
+                     + (f" attempt {v.attempt}" if v.attempt else ""))
+    if v.trial_elapsed_s is not None:
+        parts.append(f"t = {v.trial_elapsed_s:.1f} s")
+    elif v.timer_s is not None:
+        parts.append(f"timer {v.timer_s:.1f} s")
+    parts.append(f"headset: {', '.join(v.headsets) or 'none'}")
+    g = v.gateway
+    parts.append(f"robot: {'ready' if g.ready else 'NOT READY (' + g.why_not_ready() + ')'}")
+    parts.append(f"done {v.completed_trials} tasks")
+    return " | ".join(parts)
+
+
+# ------------------------------------------------------------------------------------- loop
+
+
+def run_session(runner: Runner, operator: Any, *, linger_s: float = 0.3,
+                should_stop: Callable[[], bool] = lambda: False) -> int:
+    """Drive `runner` with `operator` until quit (or, for a script, until the session ended)."""
+    runner.begin()
+    ended_at: float | None = None
+    while not should_stop():
+        runner.step()
+        view = runner.view()
+        for action, args in operator.poll(view):
+            if action == "quit":
+                return 0
+            try:
+                step = runner.operator(action, args)
+            except UnknownAction as exc:
+                operator.report(str(exc))
+                continue
+            operator.result(action, step)
+        if runner.finished and operator.exits_when_ended:
+            ended_at = ended_at or time.monotonic()
+            if time.monotonic() - ended_at >= linger_s:  # let the last messages reach the headset
+                return 0
+    return 0

@@ -1,0 +1,373 @@
+"""The I/O edge of the experiment server: one loop around the session engine.
+
+Each turn of the loop (`Runner.step`): poll the headset link and the gateway link, turn what
+they report into engine events (answers, acks, peer health), forward every CMO pose from the
+gateway's state stream to the headset, run the completion rule on those poses for the running
+attempt, let time pass in the engine (`tick`), and refresh the task timer / pause countdown the
+headset shows. Operator actions come in through `Runner.operator` (from console.py).
+
+Every engine step goes through `_apply`, which keeps the one rule crash safety rests on:
+the step's records and the engine's new snapshot are committed to the study database in one
+transaction first, and only then are its actions performed (messages published, gateway
+commands sent, headset acks, recorder hooks). See docs/running-a-study.md.
+
+The recorder plugs in through `Recorder` (hooks with no-op defaults in `NullRecorder`):
+`on_message(link, direction, message, peer)` sees every message on every link ("stream" for
+what the server publishes to headsets, "headset" for requests and replies, "gateway" for both
+directions of the gateway link, "session" for session_event and operator_action), and the
+trial/set/session hooks see the committed records.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from experiment_server.completion import CompletionDetector, GoalPose
+from experiment_server.db import StudyDb
+from experiment_server.export import export_tables
+from experiment_server.gateway_link import (GatewayAcked, GatewayClock, GatewayHealth, GatewayLink, GatewayLost,
+                                            GatewayState)
+from experiment_server.session import (OPERATOR_ACTIONS, EventRecord, GatewayCommand, OperatorRecord, Publish,
+                                       SessionEnd, SetBegin, SetEnd, Step, TrialEnd, TrialStart, Event)
+from experiment_server.sessions import OpenSession, utc_now
+from protocols.codec import Encoder, Message
+from protocols.poses import planar
+from unity_bridge.server import (ClockEstimated, HeadsetConnected, HeadsetDropped, HeadsetLink, HeadsetRejoined,
+                                 HeadsetRequest)
+
+__all__ = ["NullRecorder", "Recorder", "Runner", "RunnerView", "UnknownAction", "gateway_tap", "headset_tap"]
+
+log = logging.getLogger("comanip.runner")
+
+UI_TIMER_INTERVAL_NS = 100_000_000   # the headset's task timer and pause countdown, 10 Hz
+TYPED_ACTIONS = ("tlx", "survey")     # answers typed at the console
+
+
+class UnknownAction(ValueError):
+    """An operator action the server does not know (nothing is done or recorded)."""
+
+
+class Recorder(Protocol):
+    """What the runner tells a recorder. Every hook is called after the commit it reports."""
+
+    def on_session_open(self, session: OpenSession, resumed: bool) -> None: ...
+    def on_message(self, link: str, direction: str, message: Message, peer: str | None) -> None: ...
+    def on_clock_offset(self, peer: str, offset_ns: int) -> None: ...
+    def on_set_begin(self, record: SetBegin) -> None: ...
+    def on_set_end(self, record: SetEnd) -> None: ...
+    def on_trial_begin(self, record: TrialStart) -> None: ...
+    def on_trial_end(self, record: TrialEnd) -> None: ...
+    def on_session_end(self, status: str) -> None: ...
+    def close(self) -> None: ...
+
+
+class NullRecorder:
+    """The default recorder: does nothing. Subclass it and override the hooks you need."""
+
+    def on_session_open(self, session: OpenSession, resumed: bool) -> None:
+        pass
+
+    def on_message(self, link: str, direction: str, message: Message, peer: str | None) -> None:
+        pass
+
+    def on_clock_offset(self, peer: str, offset_ns: int) -> None:
+        pass
+
+    def on_set_begin(self, record: SetBegin) -> None:
+        pass
+
+    def on_set_end(self, record: SetEnd) -> None:
+        pass
+
+    def on_trial_begin(self, record: TrialStart) -> None:
+        pass
+
+    def on_trial_end(self, record: TrialEnd) -> None:
+        pass
+
+    def on_session_end(self, status: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class RunnerView:
+    """What the console shows and what a script's conditions are judged on."""
+
+    session_id: str
+    participant_id: str
+    state: str
+    paused: bool
+    pause_reason: str
+    set_index: int | None
+    n_sets: int
+    task_index: int | None
+    n_tasks: int
+    task: str | None
+    attempt: int | None
+    condition: str | None
+    trial_elapsed_s: float | None
+    timer_s: float | None
+    completed_trials: int
+    headsets: tuple[str, ...]
+    gateway: GatewayHealth
+    prompt: Mapping[str, Any] | None
+    ended: bool
+    ended_status: str | None
+
+
+class Runner:
+    """Runs one session on real links. Call `begin()` once, then `step()` until `finished`."""
+
+    def __init__(self, session: OpenSession, db: StudyDb, headset: HeadsetLink, gateway: GatewayLink, *,
+                 recorder: Recorder | None = None, clock_ns: Callable[[], int] = time.monotonic_ns,
+                 utc: Callable[[], str] = utc_now) -> None:
+        self.session = session
+        self.db = db
+        self.headset = headset
+        self.gateway = gateway
+        self.recorder: Recorder = recorder if recorder is not None else NullRecorder()
+        self._clock_ns = clock_ns
+        self._utc = utc
+        self.engine = session.engine()
+        self.study = session.study
+        self.resumed = session.row.steps > 0
+        self._journal = Encoder(clock_ns)
+        self._detector: CompletionDetector | None = None
+        self._detector_key: tuple[int, int, int] | None = None
+        self._headset_live = False
+        self._gateway_ready = False
+        self._next_ui_ns = 0
+        self.headset.set_session_id(session.session_id)
+        self.finished = False
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def begin(self) -> Step:
+        """Announce a new session, or restore an interrupted one (its running task becomes a new attempt)."""
+        self.recorder.on_session_open(self.session, self.resumed)
+        now = self._clock_ns()
+        if self.resumed:
+            step = self._apply(self.engine.handle(Event("restarted"), now))
+        else:
+            step = self._apply(self.engine.start(now))
+        self.finished = self.engine.ended
+        return step
+
+    def close(self) -> None:
+        """Write the session's tables, say goodbye to the gateway, close the links and the recorder."""
+        try:
+            export_tables(self.db, self.session.folder / "tables", [self.session.session_id])
+        finally:
+            self.gateway.close("experiment server stopped")
+            self.headset.close()
+            self.recorder.close()
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def step(self, timeout_ms: int = 5) -> None:
+        """One turn: links, health, completion, timers, headset UI. Waits at most `timeout_ms`."""
+        wait_ms = max(0, min(timeout_ms, (self.gateway.next_due_ns() - self._clock_ns()) // 1_000_000))
+        for ev in self.headset.poll(int(wait_ms)):
+            self._on_headset(ev)
+        for gev in self.gateway.poll(0):
+            self._on_gateway(gev)
+        self._health()
+        now = self._clock_ns()
+        for st in self.engine.tick(now, self.gateway.latest_cmo()):
+            self._apply(st)
+        self._ui(now)
+        self.finished = self.engine.ended
+
+    def operator(self, action: str, args: Mapping[str, Any] | None = None) -> Step:
+        """An operator action from the console or a script; unknown actions raise UnknownAction."""
+        args = dict(args or {})
+        if action == "tlx":
+            event = Event("tlx_answered", {**args, "source": "console"})
+        elif action == "survey":
+            prompt = self.engine.current_prompt()
+            qid = prompt["questionnaire"] if prompt and prompt["kind"] == "survey" else args.get("questionnaire")
+            event = Event("survey_answered", {"questionnaire": qid, **args, "source": "console"})
+        elif action in OPERATOR_ACTIONS:
+            event = Event(action, args)
+        else:
+            raise UnknownAction(f"unknown operator action {action!r}; known: "
+                                f"{', '.join((*OPERATOR_ACTIONS, *TYPED_ACTIONS))}")
+        step = self._apply(self.engine.handle(event, self._clock_ns()))
+        if step.accepted and action in TYPED_ACTIONS:
+            # Answered on paper: a headset joining later must not be asked again.
+            self.headset.retract("tlx_prompt" if action == "tlx" else "survey_prompt")
+        return step
+
+    def view(self) -> RunnerView:
+        now = self._clock_ns()
+        e = self.engine
+        snap = e.snapshot()
+        trial = snap["trial"] if snap["state"] == "task_go" else None
+        set_index = snap["set_index"]
+        condition = None if set_index is None else self.session.plan.sets[set_index].condition
+        task = None
+        if set_index is not None and snap["task_index"] is not None:
+            task = self.session.plan.sets[set_index].tasks[snap["task_index"]].task
+        return RunnerView(
+            session_id=self.session.session_id, participant_id=self.session.participant_id, state=snap["state"],
+            paused=snap["paused"], pause_reason=snap["pause_reason"], set_index=set_index,
+            n_sets=self.session.plan.n_sets, task_index=snap["task_index"],
+            n_tasks=len(self.session.plan.sets[0].tasks), task=task,
+            attempt=None if trial is None else trial["attempt"], condition=condition,
+            trial_elapsed_s=None if trial is None else (now - trial["go_ns"]) / 1e9,
+            timer_s=e.timer_seconds(snap, now), completed_trials=snap["completed_trials"],
+            headsets=tuple(c.client_id for c in self.headset.clients() if c.live), gateway=self.gateway.health(),
+            prompt=e.current_prompt(), ended=e.ended, ended_status=snap["ended_status"])
+
+    # -- commit, then act --------------------------------------------------------------------
+
+    def _apply(self, step: Step) -> Step:
+        if step.records or step.accepted:
+            self.db.commit_step(self.session.session_id, self.engine.snapshot(), step.records,
+                                now_ns=self._clock_ns(), utc=self._utc())
+        for rec in step.records:
+            self._after_commit(rec)
+        for act in step.actions:
+            if isinstance(act, Publish):
+                self.headset.publish(act.type, act.payload)
+            elif isinstance(act, GatewayCommand):
+                self.gateway.send_command(act.command, act.condition, act.reason, act.purpose)
+        return step
+
+    def _after_commit(self, rec: Any) -> None:
+        r = self.recorder
+        if isinstance(rec, EventRecord):
+            r.on_message("session", "out", self._journal.message(
+                "session_event", {"event": rec.event[:64], "state": rec.state[:48], "detail": rec.detail}), None)
+        elif isinstance(rec, OperatorRecord):
+            r.on_message("session", "out", self._journal.message(
+                "operator_action", {"action": rec.action[:48], "args": rec.args, "ok": rec.ok,
+                                    "reason": rec.reason[:256]}), None)
+        elif isinstance(rec, TrialStart):
+            r.on_trial_begin(rec)
+        elif isinstance(rec, TrialEnd):
+            r.on_trial_end(rec)
+        elif isinstance(rec, SetBegin):
+            r.on_set_begin(rec)
+        elif isinstance(rec, SetEnd):
+            r.on_set_end(rec)
+        elif isinstance(rec, SessionEnd):
+            r.on_session_end(rec.status)
+
+    def _feed(self, name: str, args: Mapping[str, Any] | None = None) -> Step:
+        return self._apply(self.engine.handle(Event(name, dict(args or {})), self._clock_ns()))
+
+    # -- links -> events -----------------------------------------------------------------------
+
+    def _on_headset(self, ev: Any) -> None:
+        if isinstance(ev, (HeadsetConnected, HeadsetRejoined, HeadsetDropped)):
+            return  # presence is judged in _health from the live clients
+        if isinstance(ev, ClockEstimated):
+            self.recorder.on_clock_offset(ev.client_id, ev.estimate.offset_ns)
+        elif isinstance(ev, HeadsetRequest):
+            msg, p = ev.message, ev.message.payload
+            if msg.type == "tlx_answer":
+                step = self._feed("tlx_answered", {"set_index": p["set_index"], "ratings": p["ratings"],
+                                                   "pairwise_choices": p["pairwise_choices"],
+                                                   "prompt_id": p["prompt_id"], "source": "headset"})
+            elif msg.type == "survey_answer":
+                step = self._feed("survey_answered", {"questionnaire": p["questionnaire"], "answers": p["answers"],
+                                                      "prompt_id": p["prompt_id"], "source": "headset"})
+            else:
+                self.headset.ack(ev.client_id, msg, False, f"{msg.type} is not handled by the experiment server")
+                return
+            self.headset.ack(ev.client_id, msg, step.accepted, step.reason[:256])
+
+    def _on_gateway(self, ev: Any) -> None:
+        if isinstance(ev, GatewayState):
+            cmo = ev.message.payload["cmo_pose"]
+            self.headset.publish("cmo_pose", cmo)
+            self._completion(ev.t_recv_ns, cmo)
+        elif isinstance(ev, GatewayAcked):
+            self._feed("gateway_ack", {"purpose": ev.purpose, "command": ev.command, "command_id": ev.command_id,
+                                       "ok": ev.ok, "reason": ev.reason, "supervisor": ev.supervisor})
+        elif isinstance(ev, GatewayLost):
+            self._feed("gateway_ack", {"purpose": ev.purpose, "command": ev.command, "command_id": ev.command_id,
+                                       "ok": False, "reason": "no ack from the gateway", "supervisor": "UNKNOWN"})
+        elif isinstance(ev, GatewayClock):
+            est = ev.estimate
+            self.headset.publish("clock_offset", {"peer": "gateway", "offset_ns": est.offset_ns,
+                                                  "delay_ns": est.delay_ns, "samples": est.samples})
+            self.recorder.on_clock_offset("gateway", est.offset_ns)
+
+    def _health(self) -> None:
+        live = any(c.live for c in self.headset.clients())
+        if live != self._headset_live:
+            self._headset_live = live
+            self._feed("headset_connected" if live else "headset_dropped")
+        health = self.gateway.health()
+        if health.ready != self._gateway_ready:
+            self._gateway_ready = health.ready
+            if health.ready:
+                self._feed("gateway_ready", {"supervisor": health.supervisor})
+            else:
+                self._feed("gateway_stopped", {"reason": health.why_not_ready()})
+
+    def _completion(self, t_ns: int, cmo: dict[str, Any]) -> None:
+        trial = self.engine.trial
+        if trial is None:
+            self._detector, self._detector_key = None, None
+            return
+        key = (trial["set_index"], trial["task_index"], trial["attempt"])
+        if key != self._detector_key:
+            gx, gy, gyaw = trial["goal"]
+            rule = self.study.completion
+            self._detector = CompletionDetector(
+                GoalPose(gx, gy, gyaw), position_tolerance_m=rule.position_tolerance_m,
+                yaw_tolerance_rad=math.radians(rule.yaw_tolerance_deg), dwell_ns=int(self.study.dwell_s * 1e9))
+            self._detector_key = key
+        if t_ns <= trial["go_ns"]:
+            return
+        x, y, yaw = planar(cmo)
+        assert self._detector is not None
+        done = self._detector.update(t_ns, x, y, yaw)
+        if done is not None:
+            self._feed("task_completed", {"set_index": key[0], "task_index": key[1], "attempt": key[2],
+                                          "entered_ns": done.entered_ns, "confirmed_ns": done.confirmed_ns,
+                                          "path_length_m": done.path_length_m})
+
+    def _ui(self, now: int) -> None:
+        if now < self._next_ui_ns or self.engine.paused:
+            return
+        self._next_ui_ns = now + UI_TIMER_INTERVAL_NS
+        state = self.engine.state
+        if state == "task_go":
+            trial = self.engine.trial
+            if trial is not None:
+                self.headset.publish("ui_prompt", {"kind": "timer", "text": "", "countdown_s": None,
+                                                   "timer_s": max(0.0, (now - trial["go_ns"]) / 1e9)})
+        elif state == "task_pause":
+            left = self.engine.timer_remaining_ns(now)
+            if left is not None:
+                self.headset.publish("ui_prompt", {"kind": "pause", "text": "Next task in", "timer_s": None,
+                                                   "countdown_s": left / 1e9})
+
+
+def headset_tap(recorder: Recorder) -> Callable[[str, str, Message], None]:
+    """HeadsetLink's tap -> `Recorder.on_message` ("stream" for publishes, "headset" for requests/replies)."""
+    def tap(direction: str, peer: str, message: Message) -> None:
+        if peer == "*":
+            recorder.on_message("stream", direction, message, None)
+        else:
+            recorder.on_message("headset", direction, message, peer)
+    return tap
+
+
+def gateway_tap(recorder: Recorder) -> Callable[[str, Message], None]:
+    """GatewayLink's tap -> `Recorder.on_message("gateway", ...)`."""
+    def tap(direction: str, message: Message) -> None:
+        recorder.on_message("gateway", direction, message, "gateway")
+    return tap

@@ -1,0 +1,1 @@
+"""Stand-ins for peers of the experiment server, speaking the real wire protocol (tests, demo)."""
