@@ -26,6 +26,7 @@ def test_check_mode_reports_a_stale_file(tmp_path) -> None:
     (pkg / "package.json").write_text("{}", encoding="utf-8")
     assert pkg / "Runtime" / "Protocol" / "Generated" / "Schemas.g.cs" in stale_files(pkg)
     for path, text in unity_codegen.render_all(pkg).items():
+        path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(text, encoding="utf-8")
     assert stale_files(pkg) == []
     (pkg / "orphan.cs.meta").write_text("x", encoding="utf-8")
