@@ -131,7 +131,6 @@ namespace Comanip.Headset.Protocol
             switch (p.Kind)
             {
                 case UiPromptMsg.KindValues.Instruction:
-                    _timer.Stop(nowNs);
                     Raise(Instruction, p.Text);
                     break;
                 case UiPromptMsg.KindValues.Go:
