@@ -91,3 +91,17 @@ def test_csharp_constants_match_the_python_codec() -> None:
     assert "MaxMessageBytes = 64 * 1024;" in text and MAX_MESSAGE_BYTES == 64 * 1024
     versions = re.search(r"new List<int> \{ ([\d, ]+) \}", text).group(1)
     assert tuple(int(v) for v in versions.split(",")) == SUPPORTED_VERSIONS
+
+
+def test_csharp_link_defaults_follow_protocols_headset_rules() -> None:
+    from protocols import headset_rules as rules
+
+    text = (PROTOCOL_DIR / "HeadsetLink.cs").read_text(encoding="utf-8")
+    opts = {k: int(v) for k, v in re.findall(r"public (?:long|int) (\w+) = (\d+)L?;", text)}
+    assert opts["HelloTimeoutNs"] == opts["MaxRetryNs"] == rules.HELLO_RETRY_MS * 1_000_000
+    assert opts["MinLinkTimeoutNs"] == rules.SERVER_SILENT_MS * 1_000_000
+    assert opts["LinkTimeoutHeartbeats"] == 4
+    assert opts["ClockBurstSize"] == rules.CLOCK_SYNC_BURST
+    assert opts["ClockResyncNs"] == int(rules.CLOCK_SYNC_INTERVAL_S * 1e9)
+    assert opts["ClockPingTimeoutNs"] == rules.CLOCK_PING_TIMEOUT_MS * 1_000_000
+    assert rules.NOT_WELCOMED.startswith(re.search(r'NotWelcomed = "(\w+)"', text).group(1))

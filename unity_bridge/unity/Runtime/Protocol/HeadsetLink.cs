@@ -60,7 +60,7 @@ namespace Comanip.Headset.Protocol
         public long RefusedRetryNs = 10000000000L;
         public int ClockBurstSize = 8;
         public long ClockPingSpacingNs = 50000000L;
-        public long ClockPingTimeoutNs = 1000000000L;
+        public long ClockPingTimeoutNs = 500000000L;
         /// <summary>Clock bursts repeat at this period so drift is tracked through a session.</summary>
         public long ClockResyncNs = 30000000000L;
         /// <summary>The server is lost after this many heartbeat intervals without any answer (at least MinLinkTimeoutNs).</summary>
