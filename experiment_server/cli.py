@@ -195,8 +195,7 @@ def _export(args: argparse.Namespace) -> int:
 # -- serve ---------------------------------------------------------------------------------
 
 
-def _open_for_serving(args: argparse.Namespace, db: Any) -> OpenSession:
-    study = load_study(args.study) if args.study else None
+def _open_for_serving(args: argparse.Namespace, db: Any, study: Any) -> OpenSession:
     session_id = getattr(args, "session", None)
     if session_id:
         return open_session(db, args.data, session_id, study=study, time_scale=args.time_scale)
@@ -231,8 +230,13 @@ def _serve(args: argparse.Namespace) -> int:
     gateway_keys = CurveClientKeys.load(*args.gateway_keys) if args.gateway_keys else None
     if gateway_keys is None and not _loopback(args.gateway):
         raise CliError(f"the gateway at {args.gateway} is off loopback: give --gateway-keys (CURVE)")
-    db = open_db(args.data)
-    session = _open_for_serving(args, db)
+    study = load_study(args.study) if args.study else None
+    db = open_db(args.data, create=not getattr(args, "session", None))
+    try:
+        session = _open_for_serving(args, db, study)
+    except BaseException:
+        db.close()
+        raise
     lock = SessionLock(session.folder)
     if not lock.acquire():
         raise CliError(f"session {session.session_id} is already being run by process {lock.holder()}")

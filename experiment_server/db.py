@@ -52,7 +52,7 @@ CREATE TABLE IF NOT EXISTS meta (
     value TEXT NOT NULL
 );
 CREATE TABLE IF NOT EXISTS participants (
-    participant_id  TEXT PRIMARY KEY,               -- pseudonym made by the server, e.g. P-7K3QH
+    participant_id  TEXT PRIMARY KEY,               -- pseudonym made by the server (P-XXXXXX)
     enrolment_index INTEGER NOT NULL UNIQUE,        -- 0, 1, ... in enrolment order (Latin square row)
     study_name      TEXT NOT NULL,
     created_utc     TEXT NOT NULL
@@ -66,7 +66,7 @@ CREATE TABLE IF NOT EXISTS consents (
     PRIMARY KEY (participant_id, session_id)
 );
 CREATE TABLE IF NOT EXISTS sessions (
-    session_id     TEXT PRIMARY KEY,                -- e.g. S-20261214-001
+    session_id     TEXT PRIMARY KEY,                -- S-YYYYMMDD-NNN
     participant_id TEXT NOT NULL REFERENCES participants ON DELETE CASCADE,
     study_name     TEXT NOT NULL,
     study_version  INTEGER NOT NULL,
