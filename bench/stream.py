@@ -2,11 +2,12 @@
 
     .venv/bin/python bench/stream.py [--seconds 10] [--rounds 2] [--rate 120] [--headsets 4] [--codec-n 3000]
 
-1. Latency of a cmo_pose at --rate Hz on loopback from `HeadsetLink.publish` (validate, encode,
-   cache, XPUB send) to its receipt in a `HeadsetSim` running in its own process (SUB drain,
-   decode, validate), with the sim also heartbeating and answering clock pings as a headset does.
-   Baseline, in the same run, interleaved over --rounds: raw pyzmq PUB -> SUB of the same bytes
-   (json.loads only).
+1. Latency of a cmo_pose at --rate Hz on loopback from just before `HeadsetLink.publish`
+   (validate, stamp, encode, cache, XPUB send) to the moment a `HeadsetSim` in its own process
+   holds it decoded and validated (SUB drain, decode, validate), with the sim also heartbeating
+   and answering clock pings as a headset does; the start time travels in the pose's own
+   timestamp. Baseline, in the same run, interleaved over --rounds: raw pyzmq PUB -> SUB of the
+   same bytes (json.dumps before, json.loads after, nothing else).
    Both ends read CLOCK_MONOTONIC, which every process on the host shares. Then the same with
    --headsets receivers at once. Prints p50 / p99 / max and the ratio link/raw.
 2. Codec cost per message for cmo_pose and gateway_state: Encoder.encode (validate + dumps) +
@@ -33,7 +34,7 @@ import numpy as np  # noqa: E402
 import zmq  # noqa: E402
 
 from protocols.codec import Encoder, decode, encode_message  # noqa: E402
-from protocols.poses import pose_in_frame  # noqa: E402
+from protocols.poses import pose_in_frame, stamp_ns  # noqa: E402
 from protocols.schema import message_types  # noqa: E402
 
 END_STATE = {"session_id": None, "participant_id": None, "state": "ended", "set_index": None, "n_sets": 16,
@@ -47,9 +48,9 @@ def sim_receiver(stream_port: int, request_port: int, client_id: str, results) -
 
     lat: list[int] = []
 
-    def on_stream(rec) -> None:
+    def on_stream(rec) -> None:  # called once the message is decoded and validated
         if rec.message.type == "cmo_pose":
-            lat.append(rec.t_recv_ns - rec.message.stamp_ns)
+            lat.append(time.monotonic_ns() - stamp_ns(rec.message.payload["timestamp"]))
 
     sim = HeadsetSim("127.0.0.1", stream_port, request_port, client_id=client_id, on_stream=on_stream)
     sim.connect()
@@ -75,9 +76,9 @@ def raw_receiver(port: int, client_id: str, ready, results) -> None:
         if not sub.poll(50):
             continue
         topic, data = sub.recv_multipart()
-        t = time.monotonic_ns()
         if topic == b"cmo_pose":
-            lat.append(t - json.loads(data)["stamp_ns"])
+            pose = json.loads(data)["payload"]
+            lat.append(time.monotonic_ns() - stamp_ns(pose["timestamp"]))
         elif topic == b"probe" and not announced:
             ready.put(client_id)
             announced = True
