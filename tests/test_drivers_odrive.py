@@ -375,3 +375,28 @@ def test_sim_clear_errors_is_board_wide(bare_sim: tuple[OdriveSimulator, Sniffer
     sniffer.bus.send(to_message(probe))
     next_reply(sniffer, probe.arbitration_id)
     assert sim.axis(0).axis_error == AxisError.NONE and sim.axis(1).axis_error == AxisError.NONE
+
+
+def test_sim_lockstep_ramp_is_exact() -> None:
+    t = [10**9]
+    channel = f"test-lockstep-{uuid.uuid4().hex[:8]}"
+    sim = OdriveSimulator(channel, [(0, 0, 2.0)], watchdog_timeout_s=None, vel_ramp_rate=4.0, clock=lambda: t[0])
+    sniffer = Sniffer(channel)
+    sim.start(threaded=False)
+    try:
+        for command in (oc.SetControllerMode(ControlMode.VELOCITY_CONTROL, InputMode.VEL_RAMP),
+                        oc.SetInputVel(1.0), oc.SetAxisState(AxisState.CLOSED_LOOP_CONTROL)):
+            sniffer.bus.send(to_message(oc.encode(0, command)))
+        sim.step_to(t[0])
+        assert sim.axis(0).state is AxisState.CLOSED_LOOP_CONTROL
+        for _ in range(100):  # 0.1 s in 1 ms steps at 4 turn/s^2
+            t[0] += 1_000_000
+            sim.step_to(t[0])
+        assert sim.axis(0).vel == pytest.approx(0.4)
+        sniffer.pump()
+        estimates = [oc.decode_reply(from_message(m)) for m in sniffer.frames if m.arbitration_id == 0x009]
+        assert len(estimates) == 11  # at t = 0, 10, …, 100 ms: the 10 ms default rate
+        assert estimates[-1].vel_estimate == pytest.approx(0.4, abs=1e-6)
+    finally:
+        sim.stop()
+        sniffer.close()

@@ -253,3 +253,24 @@ def test_link_loss_is_a_fault() -> None:
 def test_simulator_binds_loopback_only() -> None:
     with pytest.raises(ValueError, match="loopback"):
         PressureControllerSim(os.urandom(32), host="0.0.0.0")
+
+
+def test_simulated_chambers_are_first_order() -> None:
+    t = [10**9]
+    sim = PressureControllerSim(KEY, sim=pneumatic_config(sim={"tau_s": 0.08}).sim, clock=lambda: t[0])
+    sim.start(threaded=False)
+    gateway = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        tx = pn.PneumaticCodec(KEY, 1, 1, link_id=1)
+        gateway.sendto(tx.pressure_command(0, 1, [100e3] * 4, target_system=2, target_component=1, joint=0,
+                                           mode=pn.PNEU_MODE_TRACK), sim.address)
+        wait_for(lambda: (sim.step_to(t[0]), sim.commands_applied)[1])  # lockstep: time stands still
+        for _ in range(80):  # one time constant in 1 ms steps
+            t[0] += 1_000_000
+            sim.step_to(t[0])
+        p = sim.pressures()[0][0]
+        assert 0.62 * 100e3 < p < 0.645 * 100e3  # 1 - (1 - 1/80)^80 = 0.634
+        assert sim.pressures()[1] == (0.0,) * 4  # other joints untouched
+    finally:
+        gateway.close()
+        sim.stop()

@@ -11,6 +11,8 @@ with the same calibration the client divides by.
 Test hooks: ``drop`` (a predicate on the sequence number: skip sending that
 record, as a lossy network would), ``status`` (the status word), ``pause()`` /
 ``resume()`` and ``send_raw()``.
+
+``start(threaded=False)`` and ``step_to(now)`` run it in lockstep with a simulated clock.
 """
 
 from __future__ import annotations
@@ -67,29 +69,32 @@ class NetFtSimulator:
         self._rdt_seq = 0
         self._ft_seq = 0
         self._bias = (0, 0, 0, 0, 0, 0)
+        self._next_ns = 0
 
     @property
     def address(self) -> tuple[str, int]:
         assert self._sock is not None, "start() first"
         return self._sock.getsockname()
 
-    def start(self) -> NetFtSimulator:
-        if self._thread is not None:
+    def start(self, *, threaded: bool = True) -> NetFtSimulator:
+        """Bind the port; ``threaded=False`` leaves the streaming to ``step_to``."""
+        if self._sock is not None:
             return self
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((self._host, self._port))
         self._sock.setblocking(False)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="netft-sim", daemon=True)
-        self._thread.start()
+        self._next_ns = self._clock()
+        if threaded:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="netft-sim", daemon=True)
+            self._thread.start()
         return self
 
     def stop(self) -> None:
-        if self._thread is None:
-            return
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        self._thread = None
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout=5.0)
+            self._thread = None
         if self._sock is not None:
             self._sock.close()
             self._sock = None
@@ -121,39 +126,43 @@ class NetFtSimulator:
         raw = self.calibration.to_counts(tuple(float(v) for v in self.wrench_source(t_ns)))
         return tuple(r - b for r, b in zip(raw, self._bias))
 
-    def _run(self) -> None:
-        assert self._sock is not None
+    def step_to(self, now: int) -> None:
+        """One pass at time ``now``: answer requests, send a record if one is due."""
         sock = self._sock
-        next_ns = self._clock()
+        if sock is None:
+            return
+        self._handle_requests(sock)
+        if now < self._next_ns:
+            return
+        self._next_ns = self._next_ns + self._period_ns if now - self._next_ns < self._period_ns else now + self._period_ns
+        with self._lock:
+            client = self._client
+            if client is None or self._paused.is_set():
+                return
+            self._rdt_seq = (self._rdt_seq + 1) % 2**32
+            self._ft_seq = (self._ft_seq + FT_RATE_HZ * self._period_ns // 1_000_000_000) % 2**32
+            record = rdt.RdtRecord(self._rdt_seq, self._ft_seq, self.status, self._counts(now))  # type: ignore[arg-type]
+            if self._remaining is not None:
+                self._remaining -= 1
+                if self._remaining <= 0:
+                    self._client = None
+            seq = self._rdt_seq
+        if self.drop is not None and self.drop(seq):
+            self.dropped.append(seq)
+            return
+        try:
+            sock.sendto(rdt.encode_record(record), client)
+            self.sent += 1
+        except OSError:
+            pass  # a UDP client that went away; keep streaming as the box does
+
+    def _run(self) -> None:
+        sock = self._sock
+        assert sock is not None
         while not self._stop.is_set():
-            wait = max(0.0, (next_ns - self._clock()) / 1e9)
-            readable, _, _ = select.select([sock], [], [], min(wait, 0.01))
-            if readable:
-                self._handle_requests(sock)
-            now = self._clock()
-            if now < next_ns:
-                continue
-            next_ns = next_ns + self._period_ns if now - next_ns < self._period_ns else now + self._period_ns
-            with self._lock:
-                client = self._client
-                if client is None or self._paused.is_set():
-                    continue
-                self._rdt_seq = (self._rdt_seq + 1) % 2**32
-                self._ft_seq = (self._ft_seq + FT_RATE_HZ * self._period_ns // 1_000_000_000) % 2**32
-                record = rdt.RdtRecord(self._rdt_seq, self._ft_seq, self.status, self._counts(now))  # type: ignore[arg-type]
-                if self._remaining is not None:
-                    self._remaining -= 1
-                    if self._remaining <= 0:
-                        self._client = None
-                seq = self._rdt_seq
-            if self.drop is not None and self.drop(seq):
-                self.dropped.append(seq)
-                continue
-            try:
-                sock.sendto(rdt.encode_record(record), client)
-                self.sent += 1
-            except OSError:
-                pass  # a UDP client that went away; keep streaming as the box does
+            wait = max(0.0, (self._next_ns - self._clock()) / 1e9)
+            select.select([sock], [], [], min(wait, 0.01))
+            self.step_to(self._clock())
 
     def _handle_requests(self, sock: socket.socket) -> None:
         while True:

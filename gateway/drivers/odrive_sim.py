@@ -25,6 +25,9 @@ firmware (reference §1, ``can_simple.cpp``, ``axis.cpp``):
 
 The plant reads wheel and steering motion through ``snapshot()``; tests inject
 faults with ``inject_error()`` and cut a node off with ``set_powered()``.
+
+By default a thread runs the nodes on the real clock; ``start(threaded=False)`` and
+``step_to(now)`` run them in lockstep with a simulated clock instead (unpaced runs).
 """
 
 from __future__ import annotations
@@ -159,8 +162,9 @@ class OdriveSimulator:
 
     # ------------------------------------------------------------------ control
 
-    def start(self) -> OdriveSimulator:
-        if self._thread is not None:
+    def start(self, *, threaded: bool = True) -> OdriveSimulator:
+        """Open the bus and boot the nodes; ``threaded=False`` leaves the stepping to ``step_to``."""
+        if self._bus is not None:
             return self
         self._bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         now = self._clock()
@@ -170,17 +174,17 @@ class OdriveSimulator:
                 node.last_feed_ns = now  # apply_config() feeds the watchdog at boot
                 node.next_heartbeat_ns = now + (i * self._hb_ns) // max(1, len(self._nodes))
                 node.next_encoder_ns = now + (i * self._enc_ns) // max(1, len(self._nodes))
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name=f"odrive-sim-{self.channel}", daemon=True)
-        self._thread.start()
+        if threaded:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name=f"odrive-sim-{self.channel}", daemon=True)
+            self._thread.start()
         return self
 
     def stop(self) -> None:
-        if self._thread is None:
-            return
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        self._thread = None
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout=5.0)
+            self._thread = None
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
@@ -218,27 +222,38 @@ class OdriveSimulator:
 
     # ------------------------------------------------------------------ thread
 
-    def _run(self) -> None:
-        assert self._bus is not None
+    def step_to(self, now: int) -> None:
+        """One pass at time ``now``: take the host's frames, move the motors, send what is due."""
         bus = self._bus
+        if bus is None:
+            return
+        msg = bus.recv(timeout=0.0)
+        while msg is not None:
+            self._receive(bus, msg, now)
+            msg = bus.recv(timeout=0.0)
+        with self._lock:
+            self._step(now)
+            out = self._cyclic(now)
+        for frame in out:
+            bus.send(to_message(frame))
+
+    def _receive(self, bus: can.BusABC, msg: can.Message, now: int) -> None:
+        with self._lock:
+            replies = self._handle(msg, now)
+        for frame in replies:
+            bus.send(to_message(frame))
+
+    def _run(self) -> None:
+        bus = self._bus
+        assert bus is not None
         while not self._stop.is_set():
-            now = self._clock()
-            out: list[oc.Frame] = []
+            self.step_to(self._clock())
             with self._lock:
-                self._step(now)
-                out.extend(self._cyclic(now))
                 wake = min([n.next_heartbeat_ns for n in self._nodes.values()]
                            + ([n.next_encoder_ns for n in self._nodes.values()] if self._enc_ns else []))
-            for frame in out:
-                bus.send(to_message(frame))
-            timeout = min(max(0.0, (wake - self._clock()) / 1e9), 0.002)
-            msg = bus.recv(timeout=timeout)
-            while msg is not None:
-                with self._lock:
-                    replies = self._handle(msg, self._clock())
-                for frame in replies:
-                    bus.send(to_message(frame))
-                msg = bus.recv(timeout=0.0)
+            msg = bus.recv(timeout=min(max(0.0, (wake - self._clock()) / 1e9), 0.002))
+            if msg is not None:  # answer at once; the next pass takes the rest
+                self._receive(bus, msg, self._clock())
 
     def _cyclic(self, now: int) -> list[oc.Frame]:
         frames = []

@@ -17,6 +17,7 @@ Command watchdog: in TRACK, no valid command for ``command_timeout_s`` applies
 raises COMMAND_TIMEOUT until the next command.
 
 ``pressures()`` is the plant's view; ``inject_fault`` and ``pause`` are test hooks.
+``start(threaded=False)`` and ``step_to(now)`` run it in lockstep with a simulated clock.
 """
 
 from __future__ import annotations
@@ -72,29 +73,34 @@ class PressureControllerSim:
         self._paused = threading.Event()
         self._thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
+        self._state_ns = int(1e9 / self.sim.state_rate_hz)
+        self._last_ns = self._next_state_ns = self._next_hb_ns = 0
 
     @property
     def address(self) -> tuple[str, int]:
         assert self._sock is not None, "start() first"
         return self._sock.getsockname()
 
-    def start(self) -> PressureControllerSim:
-        if self._thread is not None:
+    def start(self, *, threaded: bool = True) -> PressureControllerSim:
+        """Bind the port; ``threaded=False`` leaves the stepping to ``step_to``."""
+        if self._sock is not None:
             return self
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((self._host, self._port))
         self._sock.setblocking(False)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="pressure-sim", daemon=True)
-        self._thread.start()
+        now = self._clock()
+        self._last_ns = self._next_state_ns = self._next_hb_ns = now
+        if threaded:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="pressure-sim", daemon=True)
+            self._thread.start()
         return self
 
     def stop(self) -> None:
-        if self._thread is None:
-            return
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        self._thread = None
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout=5.0)
+            self._thread = None
         if self._sock is not None:
             self._sock.close()
             self._sock = None
@@ -132,40 +138,41 @@ class PressureControllerSim:
 
     # ------------------------------------------------------------------ thread
 
-    def _run(self) -> None:
-        assert self._sock is not None
+    def step_to(self, now: int) -> None:
+        """One pass at time ``now``: take commands, move the chambers, send what is due."""
         sock = self._sock
-        state_ns = int(1e9 / self.sim.state_rate_hz)
-        now = self._clock()
-        last = now
-        next_state = now
-        next_hb = now
-        while not self._stop.is_set():
-            wait = max(0.0, (min(next_state, next_hb) - self._clock()) / 1e9)
-            readable, _, _ = select.select([sock], [], [], min(wait, 0.01))
-            if readable:
-                self._receive(sock)
-            now = self._clock()
+        if sock is None:
+            return
+        self._receive(sock)
+        with self._lock:
+            self._step(now, max(0.0, (now - self._last_ns) / 1e9))
+        self._last_ns = now
+        out = b""
+        if now >= self._next_state_ns:
+            self._next_state_ns = (self._next_state_ns + self._state_ns if now - self._next_state_ns < self._state_ns
+                                   else now + self._state_ns)
+            out += self._states(now)
+        if now >= self._next_hb_ns:
+            self._next_hb_ns = now + _HEARTBEAT_NS
             with self._lock:
-                self._step(now, (now - last) / 1e9)
-            last = now
-            out = b""
-            if now >= next_state:
-                next_state = next_state + state_ns if now - next_state < state_ns else now + state_ns
-                out += self._states(now)
-            if now >= next_hb:
-                next_hb = now + _HEARTBEAT_NS
-                with self._lock:
-                    flags = 0
-                    for f in self._flags:
-                        flags |= f
-                out += self.codec.heartbeat(now, role=pn.PNEU_ROLE_CONTROLLER, max_pressure=self.max_pressure_pa,
-                                            fault_flags=flags, num_joints=self._n)
-            if out and self._peer is not None and not self._paused.is_set():
-                try:
-                    sock.sendto(out, self._peer)
-                except OSError:
-                    pass  # the gateway went away; keep controlling
+                flags = 0
+                for f in self._flags:
+                    flags |= f
+            out += self.codec.heartbeat(now, role=pn.PNEU_ROLE_CONTROLLER, max_pressure=self.max_pressure_pa,
+                                        fault_flags=flags, num_joints=self._n)
+        if out and self._peer is not None and not self._paused.is_set():
+            try:
+                sock.sendto(out, self._peer)
+            except OSError:
+                pass  # the gateway went away; keep controlling
+
+    def _run(self) -> None:
+        sock = self._sock
+        assert sock is not None
+        while not self._stop.is_set():
+            wait = max(0.0, (min(self._next_state_ns, self._next_hb_ns) - self._clock()) / 1e9)
+            select.select([sock], [], [], min(wait, 0.01))
+            self.step_to(self._clock())
 
     def _receive(self, sock: socket.socket) -> None:
         while True:
