@@ -274,3 +274,21 @@ def test_simulated_chambers_are_first_order() -> None:
     finally:
         gateway.close()
         sim.stop()
+
+
+def test_rearm_after_the_gateway_went_silent() -> None:
+    cfg = pneumatic_config(sim={"command_timeout_s": 0.2})
+    with PressureControllerSim(KEY, sim=cfg.sim) as sim:
+        cfg = pneumatic_config(sim={"command_timeout_s": 0.2}, controller_port=sim.address[1])
+        crashed = MavlinkPressureLink(cfg, key=KEY)
+        assert crashed.connect().ok and crashed.enable().ok
+        # that gateway hangs for good: the bridge times out into HOLD and says so
+        wait_for(lambda: any("COMMAND_TIMEOUT" in f.detail for f in crashed.read().faults))
+        with MavlinkPressureLink(cfg, key=KEY) as restarted:
+            assert restarted.connect().ok
+            assert "controller_fault" in {f.code for f in restarted.read().faults}  # the left-over flag ...
+            status = restarted.enable()  # ... which does not block arming; the first TRACK clears it
+            assert status.ok, status.faults
+            assert restarted.read().ok
+            assert sim.modes() == [pn.PNEU_MODE_TRACK] * 3
+        crashed.close()

@@ -181,10 +181,7 @@ class OdriveAxes(MotorAxes):
         self._require_connected("clear_errors")
         self._drain()
         feed = self._send_all([self._zero_frame(a) for a in self._axes.values()])
-        faults = feed + self._clear([a for a in self._axes.values()])
-        for ax in self._axes.values():
-            ax.details.clear()
-            ax.requested_details.clear()
+        faults = feed + self._clear(list(self._axes.values()))
         return Status(not faults, tuple(faults))
 
     def request(self, name: str, cmd: CmdId) -> Status:
@@ -374,6 +371,8 @@ class OdriveAxes(MotorAxes):
             targets = list(by_board.values())
         for a in axes:
             a.axis_error = 0  # until the next heartbeat says otherwise
+            a.details.clear()
+            a.requested_details.clear()
         return self._send_all([oc.encode(n, oc.ClearErrors(), self._fw) for n in targets])
 
     def _send_all(self, frames: list[oc.Frame]) -> list[Fault]:

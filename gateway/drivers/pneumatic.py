@@ -10,7 +10,9 @@ rejections are counted in ``read().link``.
   1/heartbeat_rate_hz), and every joint must report a PRESSURE_STATE. Nothing
   is commanded: the boards keep whatever they were doing.
 * ``enable()``: the first command of every joint is the setpoint the board is
-  already tracking (bumpless, so arming never vents or slams the arm).
+  already tracking (bumpless, so arming never vents or slams the arm); it
+  returns once every board reports TRACK for that command. Flags left from an
+  earlier session (COMMAND_TIMEOUT, SETPOINT_CLAMPED) do not block it.
 * ``write()``: setpoints [Pa], clamped to [min_pressure_pa, max_pressure_pa],
   one datagram per call carrying a PRESSURE_COMMAND per joint (joints left out
   repeat their last setpoint), at most ``command_rate_hz``. Before ``enable()``
@@ -54,6 +56,12 @@ class _Joint:
     state: pn.PressureState | None = None
     t_ns: int = 0
     setpoint: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    sent_seq: int = 0  # command_seq of the last command sent to this joint
+
+
+def _seq_reached(seen: int, sent: int) -> bool:
+    """``seen`` is ``sent`` or later, modulo 2**32."""
+    return (seen - sent) % 2**32 < 2**31
 
 
 class MavlinkPressureLink(PressureLink):
@@ -111,15 +119,39 @@ class MavlinkPressureLink(PressureLink):
         return Status(not faults, tuple(faults))
 
     def _enable(self) -> Status:
-        reading = self.read()
-        if reading.faults:
-            return Status.failed(*reading.faults)
+        refuse = [f for f in self.read().faults if not self._harmless_before_enable(f)]
+        if refuse:
+            return Status.failed(*refuse)
         for joint in self._joints.values():
             assert joint.state is not None
             joint.setpoint = self._clamp(tuple(joint.state.setpoint))[0]
         faults = self._send_commands(pn.PNEU_MODE_TRACK)
+        if faults:
+            return Status.failed(*faults)
+        # Confirmed when every board reports TRACK for this very command (as the ODrive
+        # driver waits for a closed-loop heartbeat), so no stale state reads as a fault.
+        deadline = self.now() + int(self._cfg.connect_timeout_s * 1e9)
+        while not all(j.state is not None and j.state.mode == pn.PNEU_MODE_TRACK
+                      and _seq_reached(j.state.last_command_seq, j.sent_seq) for j in self._joints.values()):
+            if self.now() >= deadline:
+                self._disable()
+                return Status.failed(*[self.fault(j.name, "enable_timeout", "the board did not confirm TRACK")
+                                       for j in self._joints.values()
+                                       if j.state is None or j.state.mode != pn.PNEU_MODE_TRACK])
+            self._heartbeat_if_due()
+            self._drain(wait_s=0.005)
         self._next_send_ns = self.now() + self._period_ns
-        return Status(not faults, tuple(faults))
+        return Status.success()
+
+    def _harmless_before_enable(self, fault: Fault) -> bool:
+        """Left over from an earlier session: a timed-out or clamped command, or rejected frames."""
+        if fault.code == "rejected_frames":
+            return True
+        if fault.code != "controller_fault":
+            return False
+        joint = self._joints[fault.source]
+        leftover = pn.mav.PNEU_FAULT_COMMAND_TIMEOUT | pn.mav.PNEU_FAULT_SETPOINT_CLAMPED
+        return joint.state is not None and not joint.state.fault_flags & ~leftover
 
     def _disable(self) -> Status:
         mode = pn.PNEU_MODE_VENT if self._cfg.disable_action == "vent" else pn.PNEU_MODE_HOLD
@@ -217,6 +249,7 @@ class MavlinkPressureLink(PressureLink):
         frames = b""
         for joint in self._joints.values():
             self._seq += 1
+            joint.sent_seq = self._seq
             frames += self.codec.pressure_command(
                 now, self._seq, joint.setpoint, target_system=self._cfg.controller_system_id,
                 target_component=self._cfg.controller_component_id, joint=joint.index, mode=mode)
