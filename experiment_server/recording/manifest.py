@@ -14,6 +14,7 @@ import platform
 import subprocess
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -39,14 +40,16 @@ def file_sha256(path: Path) -> str:
 def build_manifest(*, session_id: str, participant_id: str, study_path: Path, seeds: dict[str, Any],
                    hosts: dict[str, str], clock_offsets: dict[str, dict[str, int]] | None = None,
                    extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    from comanip import __version__
-
+    try:
+        version = metadata.version("comanip")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
     repo = Path(__file__).resolve().parents[2]
     return {
         "format": "comanip-session/1",
         "session_id": session_id,
         "participant_id": participant_id,
-        "software": {"name": "comanip", "version": __version__, "commit": _git_commit(repo),
+        "software": {"name": "comanip", "version": version, "commit": _git_commit(repo),
                      "python": sys.version.split()[0], "platform": platform.platform()},
         "study": {"file": Path(study_path).name, "sha256": file_sha256(study_path)},
         "seeds": seeds,
