@@ -5,9 +5,11 @@ Every wait is on an event with a generous timeout; no test asserts how long anyt
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import os
+import shutil
 import signal
 import stat
 import subprocess
@@ -26,7 +28,7 @@ from protocols.schema import message_types
 from protocols.transport import (REQUEST_OPTIONS, TRANSPORT_MAX_BYTES, CurveClientKeys, connect_url,
                                  curve_required, make_socket)
 from unity_bridge.config import ConfigError, HeadsetLinkConfig
-from unity_bridge.headset_sim import HeadsetSim, ScriptedPolicy, load_script
+from unity_bridge.headset_sim import HeadsetSim, ScriptedPolicy, StdinPolicy, load_script
 from unity_bridge.server import (NOT_WELCOMED, ClockEstimated, HeadsetConnected, HeadsetDropped, HeadsetLink,
                                  HeadsetRefused, HeadsetRejoined, HeadsetRequest, reply_types, request_types,
                                  stream_types)
@@ -494,3 +496,60 @@ def test_publish_refuses_a_topic_that_is_not_on_the_stream(link):
         link.reply("headset-1", "tlx_answer", example("tlx_answer"))
     assert not link.ack("nobody", Message("tlx_answer", 1, 3, 0, example("tlx_answer")), ok=True)
     assert link.stats().send_failures == {"not_connected": 1}
+
+
+def test_stdin_policy_asks_until_each_value_is_valid():
+    lines = io.StringIO("\n".join(["55", "seven", "40", "35", "101", "20", "25", "60", "15", "2", "1"]) + "\n")
+    printed: list[str] = []
+    policy = StdinPolicy(lines, out=printed.append)
+    prompt = Message("tlx_prompt", 1, 0, 0, {**example("tlx_prompt"), "weighted": True,
+                                             "pairs": [["mental", "physical"], ["effort", "frustration"]]})
+    end = time.monotonic() + WAIT_S
+    answer = None
+    while answer is None and time.monotonic() < end:
+        answer = policy.answer(prompt, 0)
+        time.sleep(0.005)
+    assert answer is not None, printed
+    check_payload("tlx_answer", answer)
+    assert answer["ratings"] == {"mental": 55, "physical": 40, "temporal": 35, "performance": 20,
+                                 "effort": 25, "frustration": 60}
+    assert answer["pairwise_choices"] == ["physical", "effort"]
+    assert sum("is not one of" in line for line in printed) == 3  # 'seven', '101' and pair answer '15' re-asked
+    assert policy.refused(prompt, "out of range") is True
+
+
+def test_headset_sim_cli_with_keys_drops_and_rejoins_by_itself(keys, tmp_path):
+    link = HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0, curve="on", keys_dir=keys))
+    client_dir = tmp_path / "on-the-headset"
+    client_dir.mkdir()
+    shutil.copy(keys / "clients/headset-1.key_secret", client_dir)
+    shutil.copy(keys / "server.key", client_dir)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "comanip", "headset-sim", "--connect",
+                             f"tcp://{HOST}:{link.stream_port}", "--request-port", str(link.request_port),
+                             "--client-id", "headset-1", "--keys", str(client_dir),
+                             "--drop-after", "0.3", "--rejoin-after", "0.3"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
+    try:
+        pump = Pump(link)
+        pump.event(HeadsetConnected, "headset-1")
+        pump.event(HeadsetDropped, "headset-1", reason="disconnected")
+        pump.event(HeadsetRejoined, "headset-1")
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=WAIT_S)
+        assert proc.returncode == 0, err.decode()
+        assert "(CURVE)" in out.decode() and link.stats().curve_refused == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        link.close()
+
+
+def test_headset_sim_cli_rejects_bad_arguments_without_a_traceback(tmp_path, capsys):
+    assert comanip_main(["headset-sim", "--rejoin-after", "1"]) == 2
+    assert "--rejoin-after needs --drop-after" in capsys.readouterr().err
+    assert comanip_main(["headset-sim", "--keys", str(tmp_path), "--duration", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "headset-sim.key_secret" in err and "does not exist" in err and "Traceback" not in err
+    assert comanip_main(["headset-sim", "--connect", "host:notaport"]) == 2

@@ -142,3 +142,15 @@ def test_message_objects_are_frozen():
     msg = Message("heartbeat", 1, 0, 0, {"client_id": "h", "status": "ok"})
     with pytest.raises(AttributeError):
         msg.seq = 2  # type: ignore[misc]
+
+
+def test_frame_vectors_convert_both_ways():
+    from protocols.frames import position_from_unity, position_to_unity, quaternion_from_unity, quaternion_to_unity
+
+    cases = load("frames.json")["cases"]
+    assert cases
+    for case in cases:
+        p, q = case["protocol"]["position"], case["protocol"]["quaternion"]
+        up, uq = case["unity"]["position"], case["unity"]["quaternion"]
+        assert list(position_to_unity(*p)) == up and list(quaternion_to_unity(*q)) == uq
+        assert list(position_from_unity(*up)) == pytest.approx(p) and list(quaternion_from_unity(*uq)) == pytest.approx(q)
