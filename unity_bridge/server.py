@@ -265,9 +265,10 @@ class HeadsetLink:
 
     def ack(self, client_id: str, message: Message, ok: bool, reason: str = "") -> bool:
         """Answer a HeadsetRequest. An accepted answer to the cached prompt retracts that prompt,
-        so a headset rejoining later is not asked again. Returns False if it could not be sent."""
+        so a headset rejoining later is not asked again. `reason` is cut to the schema's 256
+        characters. Returns False if it could not be sent."""
         sent = self._send_to(client_id, "ack", {"ack_seq": message.seq, "ack_type": message.type,
-                                                "ok": bool(ok), "reason": reason})
+                                                "ok": bool(ok), "reason": reason[:256]})
         prompt_type = _PROMPT_OF_ANSWER.get(message.type)
         if ok and prompt_type:
             cached = self.latest(prompt_type)
@@ -307,13 +308,15 @@ class HeadsetLink:
         if self._closed:
             raise RuntimeError("HeadsetLink is closed")
         events: list[HeadsetEvent] = []
-        deadline = self._clock_ns() + max(0, timeout_ms) * 1_000_000
+        # The wait is real time; timers run on the (injectable) clock that stamps messages.
+        deadline = time.monotonic_ns() + max(0, timeout_ms) * 1_000_000
         while True:
             self._service(events)
-            now = self._clock_ns()
-            if events or now >= deadline:
+            left_ns = deadline - time.monotonic_ns()
+            if events or left_ns <= 0:
                 return events
-            wait_ns = min(deadline, self._next_timer_ns(now)) - now
+            now = self._clock_ns()
+            wait_ns = min(left_ns, self._next_timer_ns(now) - now)
             self._poller.poll(max(1, -(-wait_ns // 1_000_000)))
 
     def close(self) -> None:
