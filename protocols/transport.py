@@ -18,6 +18,9 @@ Public API
 ``send_routed(sock, identity, frames) -> str | None``
                               ROUTER send with ROUTER_MANDATORY + DONTWAIT; returns None on
                               success or "unroutable"/"would_block" instead of blocking or raising.
+``start_authenticator(ctx, domain, allowed_dir)``
+                              start an ``AllowListAuthenticator`` for the server sockets of `ctx`
+                              whose ZAP domain is `domain` (``make_socket(..., zap_domain=domain)``).
 ``AllowListAuthenticator``    ZAP handler (a ``zmq.auth.thread.ThreadAuthenticator``) accepting only
                               client keys found in a directory, re-read at every handshake; every
                               refusal is logged with the key and the peer address, and counted.
