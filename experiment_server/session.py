@@ -533,7 +533,7 @@ class Engine:
         raise Refused(why_not or f"{event.name!r} is not possible now")
 
     def _observe(self, ctx: dict[str, Any], event: Event, now_ns: int, out: _Out) -> None:
-        """Peer health is tracked whatever the state; every peer event is journaled."""
+        """Peer health is tracked whatever the state; every peer event (and a restart) is journaled."""
         name = event.name
         if name == "headset_connected":
             ctx["headset_connected"] = True
@@ -543,7 +543,7 @@ class Engine:
             ctx["gateway_ready"] = True
         elif name == "gateway_stopped":
             ctx["gateway_ready"] = False
-        else:
+        elif name != "restarted":
             return
         out.records.append(EventRecord(name, ctx["state"], _jsonable(event.args)))
 

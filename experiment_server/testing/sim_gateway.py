@@ -77,6 +77,7 @@ class SimGateway:
         self.x = self.y = self.yaw = 0.0
         self.speed = 0.0
         self.pretend_moving = False  # tests: refuse set_condition as if the base moved
+        self.hold = False  # tests: the participant stands still wherever the CMO is
         self._goal: tuple[float, float, float] | None = None
         self._goal_seen_ns = 0
         self._owner: _Owner | None = None
@@ -254,7 +255,7 @@ class SimGateway:
 
     def _move(self, now_ns: int, dt: float) -> None:
         self.speed = 0.0
-        if self.supervisor != "RUNNING" or self._goal is None or dt <= 0:
+        if self.supervisor != "RUNNING" or self._goal is None or dt <= 0 or self.hold:
             return
         if now_ns - self._goal_seen_ns < self.reaction_s * 1e9:
             return

@@ -1,0 +1,398 @@
+"""Whole sessions of studies/paper.yaml through `comanip serve` on real sockets.
+
+The server runs as a subprocess, non-interactive, driven by an operator script; the headset is
+`unity_bridge.headset_sim.HeadsetSim` and the robot the simulated gateway of
+`experiment_server/testing/sim_gateway.py` (both in this process, on threads, on random free
+loopback ports). The procedure's waits are scaled down and the simulated participant walks
+fast, so a full 16 x 8 session takes seconds. No assertion is on a duration.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from experiment_server.plan import make_plan
+from experiment_server.study import load_study
+from experiment_server.testing.sim_gateway import SimGateway
+from unity_bridge.headset_sim import HeadsetSim, ScriptedPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "studies" / "paper.yaml"
+AUTO = ROOT / "experiment_server" / "testing" / "auto_operator.yaml"
+TIME_SCALE = "0.004"
+DEADLINE_S = 240  # a hung server fails the test instead of hanging the suite
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Peers:
+    """The simulated gateway and headset, running until `close()`."""
+
+    def __init__(self, policy: ScriptedPolicy | None = None) -> None:
+        self.stream_port, self.request_port = free_port(), free_port()
+        self.gateway = SimGateway(headset_stream_port=self.stream_port, speed_mps=40.0, reaction_s=0.01,
+                                  rate_hz=200.0).start()
+        self.headset = HeadsetSim("127.0.0.1", self.stream_port, self.request_port, client_id="headset-1",
+                                  policy=policy or ScriptedPolicy(seed=5))
+        self.headset.connect()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.headset.step(2)
+
+    def serve_args(self) -> list[str]:
+        return ["--headset-stream-port", str(self.stream_port), "--headset-request-port", str(self.request_port),
+                "--gateway-command-port", str(self.gateway.command_port),
+                "--gateway-state-port", str(self.gateway.state_port)]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.headset.close(goodbye=False)
+        self.gateway.stop()
+
+
+@pytest.fixture()
+def peers():
+    made: list[Peers] = []
+
+    def make(policy: ScriptedPolicy | None = None) -> Peers:
+        made.append(Peers(policy))
+        return made[-1]
+    yield make
+    for p in made:
+        p.close()
+
+
+def comanip(*args: object, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "comanip", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def new_session(data: Path) -> tuple[str, str]:
+    p = comanip("participant", "new", "--study", PAPER, "--data", data)
+    assert p.returncode == 0, p.stderr
+    pid = p.stdout.split()[0]
+    p = comanip("session", "new", "--study", PAPER, "--data", data, "--participant", pid, "--time-scale", TIME_SCALE)
+    assert p.returncode == 0, p.stderr
+    return pid, p.stdout.strip()
+
+
+def start_server(data: Path, sid: str, script: Path, peers: Peers, log: Path, *extra: str) -> subprocess.Popen:
+    out = open(log, "a", encoding="utf-8")  # noqa: SIM115 - closed with the process
+    return subprocess.Popen(
+        [sys.executable, "-m", "comanip", "serve", "--session", sid, "--data", str(data), "--script", str(script),
+         *peers.serve_args(), *extra],
+        stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def db_rows(data: Path, sql: str, *params: object) -> list[tuple]:
+    con = sqlite3.connect(f"file:{data / 'study.db'}?mode=ro", uri=True, timeout=10)
+    try:
+        return con.execute(sql, params).fetchall()
+    finally:
+        con.close()
+
+
+def wait_for(data: Path, proc: subprocess.Popen, cond: Callable[[], bool], what: str) -> None:
+    end = time.monotonic() + DEADLINE_S
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise AssertionError(f"server exited ({proc.returncode}) before {what}")
+        try:
+            if cond():
+                return
+        except sqlite3.OperationalError:
+            pass  # busy or not made yet
+        time.sleep(0.003)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def session_state(data: Path, sid: str) -> tuple[str, int, int]:
+    state, steps = db_rows(data, "SELECT state, steps FROM sessions WHERE session_id = ?", sid)[0]
+    done = db_rows(data, "SELECT COUNT(*) FROM trials WHERE session_id = ? AND status = 'completed'", sid)[0][0]
+    return state, steps, done
+
+
+def finish(proc: subprocess.Popen, log: Path) -> None:
+    try:
+        code = proc.wait(timeout=DEADLINE_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError(f"server did not finish; log:\n{log.read_text()[-3000:]}") from None
+    assert code == 0, log.read_text()[-3000:]
+
+
+def check_complete_and_unique(data: Path, sid: str, pid: str) -> dict[str, object]:
+    """Everything is there once: 128 completed tasks, 16 TLX, both surveys, the plan as drawn."""
+    status, state, plan_json = db_rows(data, "SELECT status, state, plan FROM sessions WHERE session_id = ?", sid)[0]
+    assert (status, state) == ("completed", "ended")
+    study = load_study(PAPER)
+    index = db_rows(data, "SELECT enrolment_index FROM participants WHERE participant_id = ?", pid)[0][0]
+    plan = make_plan(study, pid, index)
+    assert json.loads(plan_json) == plan.to_dict()  # the plan follows from (seed, participant), unchanged
+    assert json.loads((data / "sessions" / sid / "plan.json").read_text()) == plan.to_dict()
+
+    trials = db_rows(data, "SELECT set_index, task_index, task, attempt, status, abort_reason, condition, go_ns, "
+                           "completed_ns FROM trials WHERE session_id = ? ORDER BY trial_id", sid)
+    assert {t[4] for t in trials} <= {"completed", "aborted"}  # nothing left running
+    completed = [t for t in trials if t[4] == "completed"]
+    assert len(completed) == 128
+    assert sorted((t[0], t[1]) for t in completed) == [(s, k) for s in range(16) for k in range(8)]
+    for t in completed:
+        planned = plan.sets[t[0]]
+        assert (t[2], t[6]) == (planned.tasks[t[1]].task, planned.condition)
+        assert t[8] > t[7]
+    by_task: dict[tuple[int, int], list[tuple]] = {}
+    for t in trials:
+        by_task.setdefault((t[0], t[1]), []).append(t)
+    for attempts in by_task.values():
+        assert [a[3] for a in attempts] == list(range(1, len(attempts) + 1))  # 1, 2, ... in order
+        assert [a[4] for a in attempts][-1] == "completed" and [a[4] for a in attempts].count("completed") == 1
+    tlx = db_rows(data, "SELECT set_index FROM tlx WHERE session_id = ? ORDER BY set_index", sid)
+    assert [r[0] for r in tlx] == list(range(16))
+    survey = Counter(r[0] for r in db_rows(data, "SELECT questionnaire FROM survey_answers WHERE session_id = ?", sid))
+    assert survey == {"pre": len(study.pre.items), "post": len(study.post.items)}
+    assert db_rows(data, "SELECT COUNT(*) FROM consents WHERE session_id = ?", sid)[0][0] == 1
+    tables = data / "sessions" / sid / "tables"
+    with open(tables / "trials.csv", encoding="utf-8") as f:
+        rows = f.read().splitlines()
+    assert sum(1 for r in rows[1:] if ",completed," in r) == 128
+    return {"aborted": Counter(t[5] for t in trials if t[4] == "aborted")}
+
+
+class FirstAnswerWrong(ScriptedPolicy):
+    """Answers the pre-study survey out of range first (refused by the server), then properly."""
+
+    def __init__(self) -> None:
+        super().__init__(seed=11)
+        self.refusals: list[str] = []
+
+    def answer(self, prompt, now_ns):  # type: ignore[no-untyped-def]
+        out = super().answer(prompt, now_ns)
+        if out is not None and prompt.type == "survey_prompt" and not self.refusals:
+            out = {**out, "answers": {**out["answers"], "strength": 7}}  # a 7 on a 5-point item
+        return out
+
+    def refused(self, prompt, reason):  # type: ignore[no-untyped-def]
+        self.refusals.append(reason)
+        return True
+
+
+def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
+    data = tmp_path / "data"
+    pid, sid = new_session(data)
+    policy = FirstAnswerWrong()
+    p = peers(policy)
+    script = tmp_path / "script.yaml"
+    script.write_text(AUTO.read_text() + (
+        "- {when: {state: task_go, set_index: 1, task_index: 3, attempt: 1}, after_s: 0.005, do: abort_task,"
+        " args: {reason: test abort}}\n"
+        "- {when: {state: task_pause, set_index: 2, task_index: 5}, once: true, do: pause}\n"
+        "- {when: {state: task_pause}, do: note, once: true, args: {text: first pause}}\n"), encoding="utf-8")
+    log = tmp_path / "serve.log"
+    proc = start_server(data, sid, script, p, log)
+    finish(proc, log)
+    result = check_complete_and_unique(data, sid, pid)
+    assert result["aborted"] == Counter({"operator_abort: test abort": 1})
+    # the out-of-range answer was refused with the reason and not stored; the second one was
+    assert len(policy.refusals) == 1 and "strength" in policy.refusals[0] and "likert_5" in policy.refusals[0]
+    strength = db_rows(data, "SELECT value FROM survey_answers WHERE session_id = ? AND questionnaire = 'pre' "
+                             "AND item_id = 'strength'", sid)
+    assert len(strength) == 1 and 1 <= strength[0][0] <= 5
+    actions = db_rows(data, "SELECT action, ok FROM operator_actions WHERE session_id = ?", sid)
+    assert ("pause", 1) in actions and ("resume", 1) in actions and ("note", 1) in actions
+    # the gateway was commanded with a condition for the familiarization and each set
+    applied = [c for c, ok, _ in p.gateway.commands if c == "set_condition" and ok]
+    assert len(applied) == 17
+    # the headset saw goals, the live CMO and the session states
+    assert p.headset.stream_counts["task_goal"] >= 128 and p.headset.stream_counts["cmo_pose"] > 128
+    assert p.headset.latest["session_state"].message.payload["state"] == "ended"
+    # the recording holds the CMO poses the server forwarded
+    assert (data / "sessions" / sid / "session.mcap").stat().st_size > 0
+
+
+def test_sigkill_at_any_point_then_resume_loses_nothing_and_counts_nothing_twice(tmp_path, peers):
+    data = tmp_path / "data"
+    pid, sid = new_session(data)
+    p = peers(ScriptedPolicy(seed=2, answer_delay_s=0.15))
+    script = tmp_path / "script.yaml"
+    script.write_text(AUTO.read_text().replace(
+        "- {when: {state: support_return}, do: confirm_support_returned}",
+        "- {when: {state: support_return}, after_s: 0.1, do: confirm_support_returned}"), encoding="utf-8")
+    log = tmp_path / "serve.log"
+
+    def state() -> tuple[str, int, int]:
+        return session_state(data, sid)
+
+    kill_points: list[tuple[str, Callable[[], bool]]] = [
+        ("during start-up", lambda: True),
+        ("during a running task", lambda: state()[0] == "task_go" and state()[2] >= 3),
+        ("while waiting for the support to be returned", lambda: state()[0] == "support_return"),
+        ("during the TLX", lambda: state()[0] == "tlx" and state()[2] >= 16),
+        ("in the pause between tasks", lambda: state()[0] == "task_pause" and state()[2] >= 40),
+        ("during a running task, later", lambda: state()[0] == "task_go" and state()[2] >= 90),
+        ("during the post-study survey", lambda: state()[0] == "post_survey"),
+    ]
+    def running_attempt() -> list[tuple]:
+        return db_rows(data, "SELECT trial_id FROM trials WHERE session_id = ? AND status = 'running'", sid)
+
+    seen_restarts = 0
+    for what, cond in kill_points:
+        proc = start_server(data, sid, script, p, log, "--no-record")
+        if "running task" in what:
+            # Freeze the simulated participant so the task is surely still running at the kill.
+            while True:
+                wait_for(data, proc, cond, what)
+                p.gateway.hold = True
+                held = running_attempt()
+                time.sleep(0.05)
+                if held and running_attempt() == held:
+                    break
+                p.gateway.hold = False
+        else:
+            wait_for(data, proc, cond, what)
+        before = state()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        p.gateway.hold = False
+        after = state()
+        assert after[1] >= before[1] and after[2] >= before[2]  # what was committed stays
+        seen_restarts += 1
+    proc = start_server(data, sid, script, p, log, "--no-record")
+    finish(proc, log)
+    result = check_complete_and_unique(data, sid, pid)
+    # the tasks running at the kills were aborted as "server_restart" and redone
+    assert result["aborted"]["server_restart"] >= 2
+    restarts = db_rows(data, "SELECT COUNT(*) FROM events WHERE session_id = ? AND event = 'restarted'", sid)[0][0]
+    assert seen_restarts - 1 <= restarts <= seen_restarts  # the kill during start-up may precede the first step
+    # every restart paused the session until the operator (script) resumed it
+    resumes = db_rows(data, "SELECT COUNT(*) FROM operator_actions WHERE session_id = ? AND action = 'resume' "
+                            "AND ok = 1", sid)[0][0]
+    assert resumes >= restarts - 1
+    # and the robot stopped each time: the gateway's deadman latched ESTOP, the operator cleared it
+    assert ("clear_estop", True, "") in p.gateway.commands
+
+
+def test_a_bad_operator_script_changes_nothing(tmp_path, peers):
+    data = tmp_path / "data"
+    _, sid = new_session(data)
+    p = peers()
+    script = tmp_path / "bad.yaml"
+    script.write_text("- {when: {state: consent}, do: consent}\n- {when: {state: tlx}, do: fly_to_the_moon}\n",
+                      encoding="utf-8")
+    before = db_rows(data, "SELECT steps, state, snapshot FROM sessions WHERE session_id = ?", sid)
+    run = comanip("serve", "--session", sid, "--data", data, "--script", script, *p.serve_args())
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert "rule [1].do: unknown operator action 'fly_to_the_moon'" in run.stderr
+    assert db_rows(data, "SELECT steps, state, snapshot FROM sessions WHERE session_id = ?", sid) == before
+    assert db_rows(data, "SELECT COUNT(*) FROM operator_actions")[0][0] == 0
+
+
+def test_one_session_cannot_be_served_twice(tmp_path, peers):
+    data = tmp_path / "data"
+    _, sid = new_session(data)
+    p = peers()
+    script = tmp_path / "wait.yaml"
+    script.write_text("- {when: {state: ended}, do: quit}\n", encoding="utf-8")
+    log = tmp_path / "serve.log"
+    first = start_server(data, sid, script, p, log, "--no-record")
+    try:
+        wait_for(data, first, lambda: session_state(data, sid)[1] >= 1, "the first server to start")
+        second = comanip("serve", "--session", sid, "--data", data, "--script", script, *p.serve_args())
+        assert second.returncode == 2 and "already being run" in second.stderr
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.wait(timeout=30)
+    assert first.returncode == 0  # SIGTERM is a clean stop: links closed, tables written
+    assert (data / "sessions" / sid / "tables" / "trials.csv").exists()
+
+
+def test_interactive_console_takes_commands_and_typed_answers(tmp_path):
+    """In-process: the real runner and links, the console reading typed lines."""
+    import io
+
+    from experiment_server.console import InteractiveConsole, run_session
+    from experiment_server.gateway_link import GatewayLink
+    from experiment_server.runner import Runner
+    from experiment_server.sessions import create_session, open_db, utc_now
+    from experiment_server.participants import new_participant_id
+    from unity_bridge.config import HeadsetLinkConfig
+    from unity_bridge.server import HeadsetLink
+
+    study = load_study(PAPER).scaled(float(TIME_SCALE))
+    db = open_db(tmp_path)
+    db.bind_study(study.name)
+    pid = new_participant_id()
+    db.add_participant(pid, study.name, utc_now())
+    opened = create_session(db, tmp_path, study, pid)
+    gw = SimGateway().start()
+    headset = HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0))
+    link = GatewayLink("127.0.0.1", gw.command_port, gw.state_port)
+    runner = Runner(opened, db, headset, link)
+    typed = ["consent", "fly away", "survey", "9", *["3"] * len(study.pre.items), "note the participant is ready",
+             "gateway arm", "status", "quit"]
+    out: list[str] = []
+    console = InteractiveConsole(io.StringIO("\n".join(typed) + "\n"), out=out.append)
+    try:
+        assert run_session(runner, console) == 0
+    finally:
+        runner.close()
+        gw.stop()
+    text = "\n".join(out)
+    assert "unknown command 'fly'; type help" in text
+    assert "'9' is not one of 1..7" in text
+    rows = db.query("SELECT item_id, value, source FROM survey_answers WHERE session_id = ?", (opened.session_id,))
+    assert len(rows) == len(study.pre.items) and {(r["value"], r["source"]) for r in rows} == {(3, "console")}
+    actions = [tuple(r) for r in db.query("SELECT action, ok FROM operator_actions WHERE session_id = ?",
+                                          (opened.session_id,))]
+    assert actions == [("consent", 1), ("note", 1), ("gateway", 1)]
+    assert ("arm", True, "") in gw.commands
+    assert db.session(opened.session_id).state in ("familiarization_setup", "familiarization")
+    db.close()
+
+
+def test_console_tlx_form_checks_each_value_before_sending():
+    import io
+
+    from experiment_server.console import InteractiveConsole
+    from experiment_server.gateway_link import GatewayHealth
+    from experiment_server.runner import RunnerView
+
+    pairs = [["mental", "physical"], ["effort", "temporal"]]
+    view = RunnerView("S-1", "P-1", "tlx", False, "", 3, 16, None, 8, None, None, "B", None, None, 32, ("h",),
+                      GatewayHealth(True, True, "RUNNING", "B", (), (), 0.0),
+                      {"kind": "tlx", "set_index": 3, "weighted": True, "pairs": pairs}, False, None)
+    lines = ["tlx", "50", "52", "105", "55", "10", "20", "30", "40", "3", "2", "1"]
+    out: list[str] = []
+    console = InteractiveConsole(io.StringIO("\n".join(lines) + "\n"), out=out.append)
+    actions = []
+    end = time.monotonic() + 10
+    while not actions and time.monotonic() < end:
+        actions = [a for a in console.poll(view) if a[0] != "quit"]
+    assert actions == [("tlx", {"set_index": 3, "pairwise_choices": ["physical", "effort"],
+                                "ratings": {"mental": 50, "physical": 55, "temporal": 10, "performance": 20,
+                                            "effort": 30, "frustration": 40}})]
+    text = "\n".join(out)
+    assert "'52' is not one of 0..100 in steps of 5" in text and "'105' is not one of" in text
+    assert "'3' is not one of 1..2" in text
