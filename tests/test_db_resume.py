@@ -324,3 +324,15 @@ def test_cli_participant_and_session_commands(tmp_path):
     p = _cli("participant", "withdraw", pid, "--data", data, "--yes")
     assert p.returncode == 0 and "withdrew" in p.stdout and sid in p.stdout
     assert "0 session(s)" in _cli("session", "list", "--data", data).stdout
+
+
+def test_every_table_and_column_is_documented():
+    from experiment_server.db import SCHEMA
+
+    doc = (ROOT / "docs" / "running-a-study.md").read_text(encoding="utf-8")
+    con = sqlite3.connect(":memory:")
+    con.executescript(SCHEMA)
+    for (table,) in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'"):
+        assert f"**`{table}`**" in doc, f"table {table} is not in docs/running-a-study.md"
+        for column in con.execute(f"PRAGMA table_info({table})"):
+            assert f"`{column[1]}`" in doc, f"column {table}.{column[1]} is not in docs/running-a-study.md"
