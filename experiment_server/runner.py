@@ -20,7 +20,6 @@ trial/set/session hooks see the committed records.
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -41,8 +40,6 @@ from unity_bridge.server import (ClockEstimated, HeadsetConnected, HeadsetDroppe
                                  HeadsetRequest)
 
 __all__ = ["NullRecorder", "Recorder", "Runner", "RunnerView", "UnknownAction", "gateway_tap", "headset_tap"]
-
-log = logging.getLogger("comanip.runner")
 
 UI_TIMER_INTERVAL_NS = 100_000_000   # the headset's task timer and pause countdown, 10 Hz
 TYPED_ACTIONS = ("tlx", "survey")     # answers typed at the console

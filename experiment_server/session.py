@@ -29,8 +29,8 @@ from __future__ import annotations
 import copy
 import math
 import random
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 from experiment_server import tlx as tlx_scoring
@@ -419,14 +419,6 @@ class Engine:
         """The running attempt (set_index, task_index, task, attempt, go_ns, goal), if any."""
         t = self._ctx["trial"]
         return None if t is None or self._ctx["state"] != "task_go" or self._ctx["paused"] else dict(t)
-
-    @property
-    def set_index(self) -> int | None:
-        return self._ctx["set_index"]
-
-    @property
-    def task_index(self) -> int | None:
-        return self._ctx["task_index"]
 
     def timer_remaining_ns(self, now_ns: int) -> int | None:
         t = self._ctx["timer"]
@@ -919,11 +911,6 @@ def _jsonable(value: Any) -> Any:
     if value is None or isinstance(value, (str, int, float, bool)):
         return value
     return str(value)
-
-
-def record_as_dict(record: Any) -> dict[str, Any]:
-    """A record as a JSON-ready dict with its kind (for the journal and the recorder)."""
-    return {"kind": type(record).__name__, **_jsonable(asdict(record))}
 
 
 if __name__ == "__main__":
