@@ -269,7 +269,8 @@ def _serve(args: argparse.Namespace) -> int:
         runner.close()
         lock.release()
         db.close()
-    row = open_db(args.data).session(session.session_id)
+    with open_db(args.data) as db2:
+        row = db2.session(session.session_id)
     if row is not None:
         out(f"session {session.session_id}: {row.status}, state {row.state}; tables in {session.folder / 'tables'}")
     return code

@@ -20,6 +20,7 @@ trial/set/session hooks see the committed records.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -40,6 +41,8 @@ from unity_bridge.server import (ClockEstimated, HeadsetConnected, HeadsetDroppe
                                  HeadsetRequest)
 
 __all__ = ["NullRecorder", "Recorder", "Runner", "RunnerView", "UnknownAction", "gateway_tap", "headset_tap"]
+
+log = logging.getLogger("comanip.runner")
 
 UI_TIMER_INTERVAL_NS = 100_000_000   # the headset's task timer and pause countdown, 10 Hz
 TYPED_ACTIONS = ("tlx", "survey")     # answers typed at the console
@@ -149,7 +152,10 @@ class Runner:
 
     def begin(self) -> Step:
         """Announce a new session, or restore an interrupted one (its running task becomes a new attempt)."""
-        self.recorder.on_session_open(self.session, self.resumed)
+        try:
+            self.recorder.on_session_open(self.session, self.resumed)
+        except Exception as exc:  # noqa: BLE001 - a recording fault must never stop a session
+            log.warning("recorder failed to open: %s", exc)
         now = self._clock_ns()
         if self.resumed:
             step = self._apply(self.engine.handle(Event("restarted"), now))
@@ -240,6 +246,12 @@ class Runner:
         return step
 
     def _after_commit(self, rec: Any) -> None:
+        try:
+            self._report(rec)
+        except Exception as exc:  # noqa: BLE001 - a recording fault must never stop a session
+            log.warning("recorder failed on %s: %s", type(rec).__name__, exc)
+
+    def _report(self, rec: Any) -> None:
         r = self.recorder
         if isinstance(rec, EventRecord):
             r.on_message("session", "out", self._journal.message(
@@ -268,7 +280,7 @@ class Runner:
         if isinstance(ev, (HeadsetConnected, HeadsetRejoined, HeadsetDropped)):
             return  # presence is judged in _health from the live clients
         if isinstance(ev, ClockEstimated):
-            self.recorder.on_clock_offset(ev.client_id, ev.estimate.offset_ns)
+            self._clock_offset(ev.client_id, ev.estimate.offset_ns)
         elif isinstance(ev, HeadsetRequest):
             msg, p = ev.message, ev.message.payload
             if msg.type == "tlx_answer":
@@ -298,7 +310,13 @@ class Runner:
             est = ev.estimate
             self.headset.publish("clock_offset", {"peer": "gateway", "offset_ns": est.offset_ns,
                                                   "delay_ns": est.delay_ns, "samples": est.samples})
-            self.recorder.on_clock_offset("gateway", est.offset_ns)
+            self._clock_offset("gateway", est.offset_ns)
+
+    def _clock_offset(self, peer: str, offset_ns: int) -> None:
+        try:
+            self.recorder.on_clock_offset(peer, offset_ns)
+        except Exception as exc:  # noqa: BLE001 - a recording fault must never stop a session
+            log.warning("recorder failed on a clock offset: %s", exc)
 
     def _health(self) -> None:
         live = any(c.live for c in self.headset.clients())
@@ -356,15 +374,21 @@ class Runner:
 def headset_tap(recorder: Recorder) -> Callable[[str, str, Message], None]:
     """HeadsetLink's tap -> `Recorder.on_message` ("stream" for publishes, "headset" for requests/replies)."""
     def tap(direction: str, peer: str, message: Message) -> None:
-        if peer == "*":
-            recorder.on_message("stream", direction, message, None)
-        else:
-            recorder.on_message("headset", direction, message, peer)
+        try:
+            if peer == "*":
+                recorder.on_message("stream", direction, message, None)
+            else:
+                recorder.on_message("headset", direction, message, peer)
+        except Exception as exc:  # noqa: BLE001 - a recording fault must never stop a session
+            log.warning("recorder failed on %s: %s", message.type, exc)
     return tap
 
 
 def gateway_tap(recorder: Recorder) -> Callable[[str, Message], None]:
     """GatewayLink's tap -> `Recorder.on_message("gateway", ...)`."""
     def tap(direction: str, message: Message) -> None:
-        recorder.on_message("gateway", direction, message, "gateway")
+        try:
+            recorder.on_message("gateway", direction, message, "gateway")
+        except Exception as exc:  # noqa: BLE001 - a recording fault must never stop a session
+            log.warning("recorder failed on %s: %s", message.type, exc)
     return tap

@@ -328,15 +328,25 @@ def test_one_session_cannot_be_served_twice(tmp_path, peers):
     assert (data / "sessions" / sid / "tables" / "trials.csv").exists()
 
 
-def test_interactive_console_takes_commands_and_typed_answers(tmp_path):
-    """In-process: the real runner and links, the console reading typed lines."""
-    import io
+class ExplodingRecorder:
+    """A recorder whose every hook fails: the session must go on regardless."""
 
-    from experiment_server.console import InteractiveConsole, run_session
+    calls = 0
+
+    def __getattr__(self, name):  # type: ignore[no-untyped-def]
+        def hook(*args, **kwargs):  # type: ignore[no-untyped-def]
+            if name != "close":
+                ExplodingRecorder.calls += 1
+                raise RuntimeError(f"disk full in {name}")
+        return hook
+
+
+def in_process_runner(tmp_path, recorder=None):  # type: ignore[no-untyped-def]
+    """The real runner and links in this process, with the simulated gateway and no headset."""
     from experiment_server.gateway_link import GatewayLink
-    from experiment_server.runner import Runner
-    from experiment_server.sessions import create_session, open_db, utc_now
     from experiment_server.participants import new_participant_id
+    from experiment_server.runner import NullRecorder, Runner, gateway_tap, headset_tap
+    from experiment_server.sessions import create_session, open_db, utc_now
     from unity_bridge.config import HeadsetLinkConfig
     from unity_bridge.server import HeadsetLink
 
@@ -347,9 +357,37 @@ def test_interactive_console_takes_commands_and_typed_answers(tmp_path):
     db.add_participant(pid, study.name, utc_now())
     opened = create_session(db, tmp_path, study, pid)
     gw = SimGateway().start()
-    headset = HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0))
-    link = GatewayLink("127.0.0.1", gw.command_port, gw.state_port)
-    runner = Runner(opened, db, headset, link)
+    recorder = recorder or NullRecorder()
+    headset = HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0), tap=headset_tap(recorder))
+    link = GatewayLink("127.0.0.1", gw.command_port, gw.state_port, tap=gateway_tap(recorder))
+    return study, db, opened, gw, Runner(opened, db, headset, link, recorder=recorder)
+
+
+def test_a_failing_recorder_never_stops_the_session(tmp_path):
+    from experiment_server.console import ScriptedOperator, parse_script, run_session
+
+    study, db, opened, gw, runner = in_process_runner(tmp_path, ExplodingRecorder())
+    rules = parse_script([{"when": {"state": "consent"}, "do": "consent"},
+                          {"when": {"state": "pre_survey"}, "do": "survey",
+                           "args": {"answers": {i.id: 2 for i in study.pre.items}}},
+                          {"when": {"state": "familiarization"}, "do": "quit"}])
+    try:
+        assert run_session(runner, ScriptedOperator(rules)) == 0
+    finally:
+        runner.close()
+        gw.stop()
+    assert ExplodingRecorder.calls > 0
+    assert db.session(opened.session_id).state == "familiarization"
+    db.close()
+
+
+def test_interactive_console_takes_commands_and_typed_answers(tmp_path):
+    """In-process: the real runner and links, the console reading typed lines."""
+    import io
+
+    from experiment_server.console import InteractiveConsole, run_session
+
+    study, db, opened, gw, runner = in_process_runner(tmp_path)
     typed = ["consent", "fly away", "survey", "9", *["3"] * len(study.pre.items), "note the participant is ready",
              "gateway arm", "status", "quit"]
     out: list[str] = []
