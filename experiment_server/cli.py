@@ -48,6 +48,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--participant", required=True, help="participant id (from `comanip participant new`)")
         p.add_argument("--time-scale", type=float, default=1.0,
                        help="multiply the procedure's waits (pause, familiarization, dwell); tests and demos")
+        p.add_argument("--another-session", action="store_true",
+                       help="allow a second session for a participant who already has one")
         p = sub.add_parser("resume", help="run an interrupted session again (same as serve --session ID)")
         _serve_options(p, session_positional=True)
         p = sub.add_parser("list", help="list the sessions")
@@ -162,7 +164,7 @@ def _session_new(args: argparse.Namespace) -> int:
     study = load_study(args.study).scaled(args.time_scale)
     pid = check_participant_id(args.participant)
     with open_db(args.data) as db:
-        s = create_session(db, args.data, study, pid)
+        s = create_session(db, args.data, study, pid, another=args.another_session)
     print(s.session_id)
     return 0
 

@@ -5,8 +5,9 @@ Both are *operators*: `poll(view)` returns the actions to take now, given the ru
 on `quit` (or, for a script, when the session has ended).
 
 Interactive (`InteractiveConsole`): a line-based terminal. It prints the session state whenever
-it changes (state, set, task, pause, headset and robot health) and takes commands; `help` lists
-them. TLX and survey answers given on paper or a tablet are typed with `tlx` and `survey`, which
+it changes (state, set, task, pause, headset and robot health) and every few seconds while a
+timer runs (the task timer, the countdown, the familiarization limit), and takes commands; `help`
+lists them. TLX and survey answers given on paper or a tablet are typed with `tlx` and `survey`, which
 ask one value per line and check each against its scale before anything is sent.
 
 Scripted (`ScriptedOperator`, `load_script`): a YAML/JSON list of rules, used by tests and the
@@ -226,11 +227,15 @@ class InteractiveConsole:
 
     exits_when_ended = False
 
-    def __init__(self, stream: TextIO = sys.stdin, out: Callable[[str], None] = print) -> None:
+    def __init__(self, stream: TextIO = sys.stdin, out: Callable[[str], None] = print, *,
+                 status_every_s: float = 5.0, clock: Callable[[], float] = time.monotonic) -> None:
         self._lines: queue.Queue[str | None] = queue.Queue()
         self._out = out
         self._form: _Form | None = None
         self._shown: tuple[Any, ...] | None = None
+        self._status_every_s = status_every_s
+        self._clock = clock
+        self._last_status = 0.0
         threading.Thread(target=self._read, args=(stream,), daemon=True, name="console-input").start()
 
     def _read(self, stream: TextIO) -> None:
@@ -240,9 +245,13 @@ class InteractiveConsole:
 
     def poll(self, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
         shown = (view.state, view.paused, view.set_index, view.task_index, view.attempt, view.headsets,
-                 view.gateway.supervisor, view.gateway.ready)
-        if shown != self._shown:
+                 view.gateway.supervisor, view.gateway.ready, view.refusal)
+        now = self._clock()
+        running = view.trial_elapsed_s is not None or view.timer_s is not None
+        if shown != self._shown or (running and self._form is None and now - self._last_status >= self._status_every_s):
+            # on every change, and every few seconds while a timer runs (the task timer, the countdown)
             self._shown = shown
+            self._last_status = now
             self._out(format_view(view))
         try:
             line = self._lines.get_nowait()
@@ -370,6 +379,8 @@ def format_view(v: RunnerView) -> str:
     elif v.timer_s is not None:
         parts.append(f"timer {v.timer_s:.1f} s")
     parts.append(f"headset: {', '.join(v.headsets) or 'none'}")
+    if v.refusal:
+        parts.append(f"gateway refused the condition ({v.refusal}); asking again")
     g = v.gateway
     parts.append(f"robot: {'ready' if g.ready else 'NOT READY (' + g.why_not_ready() + ')'}")
     parts.append(f"done {v.completed_trials} tasks")

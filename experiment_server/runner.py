@@ -121,6 +121,7 @@ class RunnerView:
     prompt: Mapping[str, Any] | None
     ended: bool
     ended_status: str | None
+    refusal: str = ""  # the gateway's last refusal of the condition being applied
 
 
 class Runner:
@@ -228,7 +229,8 @@ class Runner:
             trial_elapsed_s=None if trial is None else (now - trial["go_ns"]) / 1e9,
             timer_s=e.timer_seconds(snap, now), completed_trials=snap["completed_trials"],
             headsets=tuple(c.client_id for c in self.headset.clients() if c.live), gateway=self.gateway.health(),
-            prompt=e.current_prompt(), ended=e.ended, ended_status=snap["ended_status"])
+            prompt=e.current_prompt(), ended=e.ended, ended_status=snap["ended_status"],
+            refusal=snap.get("refusal", ""))
 
     # -- commit, then act --------------------------------------------------------------------
 

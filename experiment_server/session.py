@@ -363,6 +363,7 @@ def _new_context() -> dict[str, Any]:
         "timer": None,            # {"name", "deadline_ns" (None while paused), "remaining_ns"}
         "retry_deadline_ns": None,
         "pending": None,          # purpose of the condition command awaited
+        "refusal": "",            # the gateway's last refusal of it (shown to the operator)
         "tlx_weights": None,      # weights from the first set's pairwise comparisons (first_set)
         "consent_given": False,
         "completed_trials": 0,
@@ -566,6 +567,7 @@ class Engine:
             ctx["pending"] = None
             ctx["paused"] = False
             ctx["pause_reason"] = ""
+        ctx["refusal"] = ""
         if target not in ("familiarization_setup", "applying_condition"):
             ctx["pending"] = None  # the awaited condition ack (if any) came
             ctx["retry_deadline_ns"] = None
@@ -779,6 +781,7 @@ class Engine:
                                      str(e.args.get("source", "headset")), now_ns))
 
     def _a_retry_later(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["refusal"] = str(e.args.get("reason", ""))
         ctx["retry_deadline_ns"] = now_ns + int(self.study.retry_s * 1e9)
         out.records.append(EventRecord("condition_refused", ctx["state"],
                                        {"purpose": ctx["pending"], "reason": str(e.args.get("reason", ""))}))

@@ -127,12 +127,22 @@ class OpenSession:
                       snapshot=snapshot)
 
 
-def create_session(db: StudyDb, data_dir: Path, study: Study, participant_id: str) -> OpenSession:
-    """Make a session: draw and save the plan (and the study text) before the first trial."""
+def create_session(db: StudyDb, data_dir: Path, study: Study, participant_id: str, *,
+                   another: bool = False) -> OpenSession:
+    """Make a session: draw and save the plan (and the study text) before the first trial.
+
+    A participant's second session is refused unless `another` says it is meant: the usual
+    mistake is starting anew what should be resumed, which would duplicate the participant."""
     db.bind_study(study.name)
     p = db.participant(participant_id)
     if p is None:
         raise SessionError(f"no participant {participant_id}; make one with `comanip participant new`")
+    existing = db.sessions(participant_id)
+    if existing and not another:
+        last = existing[-1]
+        raise SessionError(f"participant {participant_id} already has session {last['session_id']} "
+                           f"({last['status']}); resume it with `comanip session resume {last['session_id']}`, "
+                           "or pass --another-session for a deliberate second session")
     plan = make_plan(study, participant_id, int(p["enrolment_index"]), db.used_ranks())
     date = time.strftime("%Y%m%d", time.gmtime())
     session_id = db.new_session_id(date)

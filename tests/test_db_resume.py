@@ -195,6 +195,16 @@ def test_a_duplicate_participant_is_refused_and_changes_nothing(env):
     assert count(db, "SELECT COUNT(*) FROM participants") == 1
 
 
+def test_a_second_session_for_a_participant_must_be_meant(env):
+    study, db, tmp_path, pid = env
+    first = create_session(db, tmp_path, study, pid)
+    with pytest.raises(SessionError, match=f"already has session {first.session_id}.*resume"):
+        create_session(db, tmp_path, study, pid)
+    assert len(db.sessions(pid)) == 1
+    second = create_session(db, tmp_path, study, pid, another=True)
+    assert second.plan == first.plan  # the plan follows from (seed, participant): the same draw
+
+
 def test_one_data_directory_holds_one_study(env):
     _, db, _, _ = env
     with pytest.raises(DbError, match="belongs to study"):
@@ -309,6 +319,7 @@ def test_cli_participant_and_session_commands(tmp_path):
     assert pid in _cli("participant", "list", "--data", data).stdout
     # bad inputs: one line on stderr, status 2, nothing changed
     for args in (("session", "new", "--study", PAPER, "--data", data, "--participant", "P-000000"),
+                 ("session", "new", "--study", PAPER, "--data", data, "--participant", pid),  # a duplicate
                  ("session", "resume", "S-19990101-001", "--data", data, "--script", ROOT / "experiment_server" /
                   "testing" / "auto_operator.yaml"),
                  ("participant", "withdraw", "nobody", "--data", data, "--yes"),

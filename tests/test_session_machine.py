@@ -204,6 +204,7 @@ def test_a_refused_condition_is_sent_again_after_the_retry_time(study):
     assert sent[0].condition == d.study.condition(d.plan.sets[0].condition).to_payload()
     assert d.ack_condition(ok=False, reason="refused: base is moving (0.3 m/s)").accepted
     assert d.engine.state == "applying_condition"
+    assert "base is moving" in d.engine.snapshot()["refusal"]  # the console shows why it waits
     assert d.wait(study.retry_s / 2) == []
     steps = d.wait(study.retry_s)
     again = [a for s in steps for a in s.actions if isinstance(a, GatewayCommand)]
@@ -212,7 +213,7 @@ def test_a_refused_condition_is_sent_again_after_the_retry_time(study):
     assert d.do("gateway_ack", purpose="operator:arm", ok=True).accepted
     assert d.engine.state == "applying_condition"
     d.ack_condition()
-    assert d.engine.state == "support_removal"
+    assert d.engine.state == "support_removal" and d.engine.snapshot()["refusal"] == ""
 
 
 def test_abort_keeps_the_attempt_and_runs_the_task_again(study):
