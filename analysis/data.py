@@ -40,7 +40,7 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 
 from analysis.metrics import check_trajectory
 from experiment_server.tlx import SUBSCALES, TlxError, raw_tlx, validate_ratings, validate_weights, weighted_tlx
-from protocols.poses import quaternion_yaw
+from protocols.poses import quaternion_yaw, stamp_ns
 
 TRIALS_CSV = "tables/trials.csv"
 TLX_CSV = "tables/tlx.csv"
@@ -69,6 +69,10 @@ SCALES: dict[str, tuple[int, int]] = {"semantic_differential_7": (1, 7), "likert
 
 # Poses kept around each trial so the velocity at go/completion has neighbours on both sides.
 POSE_MARGIN_NS = 1_000_000_000
+# Bins of log time over which the clock offset of the poses' own timestamps is estimated.
+OFFSET_BIN_NS = 10_000_000_000
+# Above this share of non-advancing pose timestamps they are not trusted.
+MAX_STUCK_STAMPS = 0.01
 # A stored TLX score may differ this much from the recomputed one (rounding) without comment.
 SCORE_TOLERANCE = 0.01
 
@@ -404,6 +408,7 @@ def read_cmo_poses(
     problems = [] if problems is None else problems
     starts, ends = _merge_windows(windows) if windows is not None else ([], [])
     t: list[int] = []
+    stamps: list[int] = []
     xs: list[float] = []
     ys: list[float] = []
     yaws: list[float] = []
@@ -427,6 +432,7 @@ def read_cmo_poses(
             pos = payload["pose"]["position"]
             x, y = float(pos["x"]), float(pos["y"])
             yaw = quaternion_yaw(payload["pose"]["orientation"])
+            sampled = stamp_ns(payload["timestamp"])
         except (ValueError, KeyError, TypeError, AttributeError):
             bad["undecodable JSON payload"] += 1
             return
@@ -434,6 +440,7 @@ def read_cmo_poses(
             bad["non-finite pose"] += 1
             return
         t.append(lt)
+        stamps.append(sampled)
         xs.append(x)
         ys.append(y)
         yaws.append(yaw)
@@ -473,20 +480,59 @@ def read_cmo_poses(
         problems.append(f"{path.name}: unreadable ({exc}); no poses")
     for reason, n in sorted(bad.items()):
         problems.append(f"{path.name}: {n} {CMO_POSE_TOPIC} message(s) skipped: {reason}")
-    return _to_trajectory(t, xs, ys, yaws, path.name, problems)
+    return _to_trajectory(t, stamps, xs, ys, yaws, path.name, problems)
+
+
+def sample_times(log_ns: np.ndarray, sampled_ns: np.ndarray, bin_ns: int = OFFSET_BIN_NS) -> np.ndarray:
+    """When each pose was sampled, on the log clock (the clock of go_ns and completed_ns).
+
+    The recorder logs forwarded poses in bursts (tens of microseconds apart, then tens of
+    milliseconds of nothing), so log times are fine for placing a pose against go and
+    completion but useless for velocities. The pose's own timestamp keeps the sampling rhythm
+    but is on the sender's clock. log - sampled = clock offset + delay, and the delay is never
+    negative, so the smallest value in each `bin_ns` of log time estimates the offset (the
+    minimum-delay sample, as NTP does); it is interpolated between bins to follow drift.
+    """
+    log_ns = np.asarray(log_ns, dtype=np.int64)
+    sampled_ns = np.asarray(sampled_ns, dtype=np.int64)
+    if len(log_ns) == 0:
+        return log_ns.copy()
+    diff = log_ns - sampled_ns
+    bins = (log_ns - log_ns.min()) // bin_ns
+    order = np.lexsort((diff, bins))
+    _, first = np.unique(bins[order], return_index=True)
+    best = order[first]  # the minimum-delay sample of each bin
+    ref_t, ref_d = log_ns[best[0]], diff[best[0]]
+    offset = np.interp((log_ns - ref_t).astype(np.float64), (log_ns[best] - ref_t).astype(np.float64),
+                       (diff[best] - ref_d).astype(np.float64))  # fmt: skip
+    return sampled_ns + ref_d + np.round(offset).astype(np.int64)
 
 
 def _to_trajectory(
-    t: list[int], xs: list[float], ys: list[float], yaws: list[float], name: str, problems: list[str]
+    log: list[int], stamps: list[int], xs: list[float], ys: list[float], yaws: list[float], name: str,
+    problems: list[str],
 ) -> Trajectory:
-    """Sort by time and drop repeated time stamps (keeping the first), saying how many."""
-    ta = np.asarray(t, dtype=np.int64)
+    """Put the poses on sample times (log clock), in order, dropping repeated times and saying how many.
+
+    Falls back to the log times when the poses' own timestamps do not advance (a sender that
+    does not fill them in), and says so, since velocities from bursty log times are noise.
+    """
+    la = np.asarray(log, dtype=np.int64)
+    sa = np.asarray(stamps, dtype=np.int64)
+    by_log = np.argsort(la, kind="stable")
+    stuck = int(np.sum(np.diff(sa[by_log]) <= 0))
+    if len(la) > 1 and stuck > MAX_STUCK_STAMPS * (len(la) - 1):
+        problems.append(f"{name}: {stuck} of {len(la) - 1} {CMO_POSE_TOPIC} pose timestamps do not advance; "
+                        "timing poses by MCAP log time instead (velocities will be noisy)")  # fmt: skip
+        ta = la
+    else:
+        ta = sample_times(la, sa)
     order = np.argsort(ta, kind="stable")
     ta = ta[order]
     keep = np.ones(len(ta), dtype=bool)
     keep[1:] = np.diff(ta) > 0
     if not keep.all():
-        problems.append(f"{name}: {int((~keep).sum())} {CMO_POSE_TOPIC} sample(s) with a repeated log time dropped")
+        problems.append(f"{name}: {int((~keep).sum())} {CMO_POSE_TOPIC} sample(s) with a repeated time dropped")
     idx = order[keep]
     return Trajectory(
         ta[keep],

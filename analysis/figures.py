@@ -16,6 +16,7 @@ from matplotlib.ticker import MaxNLocator
 from analysis.tables import LIKERT_LEVELS, TASKS, Sample
 
 DPI = 120
+MAX_HISTOGRAM_MPS = 2.0
 COLORS = ("#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#937860")
 
 
@@ -24,7 +25,9 @@ def velocity_histograms(samples: Mapping[str, np.ndarray], path: Path, bin_width
     groups = [g for g, v in samples.items() if len(v)]
     if not groups:
         raise ValueError("no x-velocity samples to plot")
-    limit = max(0.6, float(np.ceil(max(np.percentile(np.abs(samples[g]), 99.5) for g in groups) * 10) / 10))
+    # the range covers 99.5 % of the samples within [0.6, MAX_HISTOGRAM_MPS]; the rest land in the end bins
+    wide = max(np.percentile(np.abs(samples[g]), 99.5) for g in groups)
+    limit = min(MAX_HISTOGRAM_MPS, max(0.6, float(np.ceil(wide * 10) / 10)))
     edges = np.arange(-limit, limit + bin_width / 2, bin_width)
     fig = Figure(figsize=(5.0 * len(groups), 3.6), dpi=DPI, layout="constrained")
     axes = fig.subplots(1, len(groups), sharex=True, sharey=True, squeeze=False)[0]

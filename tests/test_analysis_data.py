@@ -179,7 +179,7 @@ def test_pose_windows_and_bad_messages(tmp_path):
     other = w.register_channel("/elsewhere", "json", sid)
 
     def pose(t, x, frame="world"):
-        payload = {"timestamp": {"sec": 0, "nsec": 0}, "frame_id": frame,
+        payload = {"timestamp": {"sec": 0, "nsec": t * 100}, "frame_id": frame,
                    "pose": {"position": {"x": x, "y": 0.0, "z": 0.0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}  # fmt: skip
         return json.dumps({"type": "cmo_pose", "version": 1, "seq": t, "stamp_ns": t, "payload": payload}).encode()
 
@@ -197,7 +197,31 @@ def test_pose_windows_and_bad_messages(tmp_path):
     text = "\n".join(problems)
     assert "1 /cmo_pose message(s) skipped: frame_id 'base' is not 'world'" in text
     assert "1 /cmo_pose message(s) skipped: undecodable JSON payload" in text
-    assert "1 /cmo_pose sample(s) with a repeated log time dropped" in text
+    assert "1 /cmo_pose sample(s) with a repeated time dropped" in text
+
+
+def test_sample_times_undo_bursty_logging():
+    rng = np.random.default_rng(1)
+    sampled = 5_000_000_000 + np.arange(3000) * 8_333_333  # a 120 Hz sender clock, 25 s
+    offset = 123_456_789_000  # sender clock -> log clock
+    # the recorder logs in bursts: each pose waits for the next 20 ms tick, plus up to 3 ms more
+    delay = (-sampled) % 20_000_000 + rng.integers(0, 3_000_000, len(sampled))
+    delay[::50] = 0  # now and then a pose is logged at once (the minimum-delay samples)
+    log = sampled + offset + delay
+    t = data.sample_times(log, sampled)
+    np.testing.assert_array_equal(t, sampled + offset)
+    # a slow drift of the sender's clock (50 ppm) is followed to within a fraction of a sample
+    drifted = sampled + ((sampled - sampled[0]) * 50e-6).astype(np.int64)
+    t = data.sample_times(sampled + offset + delay, drifted)
+    assert np.max(np.abs(t - (sampled + offset))) < 1_000_000
+    assert len(data.sample_times(np.array([], dtype=np.int64), np.array([], dtype=np.int64))) == 0
+
+
+def test_poses_without_timestamps_fall_back_to_log_time():
+    problems: list[str] = []
+    traj = data._to_trajectory([30, 10, 20], [0, 0, 0], [3.0, 1.0, 2.0], [0.0] * 3, [0.0] * 3, "f.mcap", problems)
+    assert list(traj.t_ns) == [10, 20, 30] and list(traj.x) == [1.0, 2.0, 3.0]
+    assert "pose timestamps do not advance; timing poses by MCAP log time" in problems[0]
 
 
 def library_poses(path: Path) -> list[tuple[int, float]]:
