@@ -232,6 +232,16 @@ def test_damaged_sessions_are_reported_and_the_rest_analysed(study, tmp_path, ca
     assert "Skipped or partly used" in (out / "report.md").read_text()
 
 
+def test_histogram_range_is_bounded_by_outliers(tmp_path):
+    import numpy as np
+
+    from analysis import figures
+
+    # one absurd velocity (a timing glitch) must not ask for hundreds of thousands of bins
+    path = figures.velocity_histograms({"B": np.array([0.1, -0.2, 0.0, 5000.0])}, tmp_path / "h.png")
+    assert path.read_bytes()[:4] == b"\x89PNG"
+
+
 def test_nothing_to_analyse_exits_2(tmp_path, capsys):
     (tmp_path / "s" / "tables").mkdir(parents=True)
     (tmp_path / "s" / "manifest.json").write_text("[]")
