@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "headset-sim": ("unity_bridge.headset_sim", "a simulated headset that connects exactly as the Unity app does"),
     "participant": ("experiment_server.cli", "make, list and withdraw pseudonymous participants"),
     "session": ("experiment_server.cli", "make, resume and list study sessions"),
+    "gateway": ("gateway.cli", "run the robot gateway (control loop, supervisor, command port); --sim for the simulated robot"),
     "serve": ("experiment_server.cli", "run a study session: the experiment server with its operator console"),
     "export": ("experiment_server.cli", "write the study database as tidy CSV tables"),
     "replay": ("experiment_server.recording.replay_cli", "rebuild a session's rerun recording from its MCAP and open or write it"),

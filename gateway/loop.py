@@ -243,6 +243,7 @@ class GatewayLoop:
         self._last_pressures: tuple[tuple[float, ...], ...] | None = None
         self._pending_faults: list[str] = []
         self._enable_tried = False
+        self._pneumatics_live = False  # the arm is actuated only after the operator's first arm/MRAC command
         self._swerve_synced = False
         self._state_every = max(1, round(config.rate_hz / config.state_rate_hz))
         self._last_poses: dict[str, tuple[Pose, int]] = {}  # for the state message while a tracker is out
@@ -492,7 +493,9 @@ class GatewayLoop:
                 self.mrac = JointMrac(self.config.mrac, self._bias_kpa())
             self.mrac.freeze()
             self.mrac_mode = MracMode.FROZEN
-        elif event is Event.CLEAR_ESTOP and verdict.clear_axis_errors:
+        if event in (Event.ARM, Event.MRAC_SETTLE, Event.MRAC_FREEZE):
+            self._pneumatics_live = True
+        if event is Event.CLEAR_ESTOP and verdict.clear_axis_errors:
             try:
                 status = self.devices.motors.clear_errors()
                 self._pending_faults += [self._fault_text(f) for f in status.faults]
@@ -541,9 +544,12 @@ class GatewayLoop:
         except Exception as exc:
             self._pending_faults.append(f"motors.write raised {type(exc).__name__}: {exc}")
         pressures = decision.command.pressures_kpa
-        if pressures:
+        if pressures and self._pneumatics_live:
             self._last_pressures = pressures
             try:
+                if self.devices.pressure.lifecycle is Lifecycle.CONNECTED:
+                    status = self.devices.pressure.enable()  # bumpless: starts from the boards' setpoints
+                    self._pending_faults += ["pressure enable failed: " + self._fault_text(f) for f in status.faults]
                 out = self.devices.pressure.write({j: [p * 1000.0 for p in row] for j, row in zip(self.wiring.joints, pressures)})
                 self._pending_faults += [self._fault_text(f) for f in out.faults]
             except Exception as exc:

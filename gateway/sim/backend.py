@@ -1,0 +1,497 @@
+"""The simulated robot behind the gateway's real drivers: `comanip gateway --sim`.
+
+What is simulated, and how it is reached (always the real wire protocol):
+
+* eight ODrive v3 axes as CAN Simple nodes on a private python-can ``virtual`` channel,
+  driven by the real ``OdriveAxes`` driver;
+* the pressure controller answering signed MAVLink over UDP on 127.0.0.1, driven by the
+  real pneumatic link driver;
+* three Net F/T boxes streaming RDT records over UDP on 127.0.0.1 (the robot plate and the
+  two handles), read by the real RDT client;
+* the VIVE trackers as a simulated pose source;
+* a planar plant (base + spring-damper arm + CMO, ``gateway.sim.plant``) that the wheels
+  and steering of the simulated ODrives move, and that feeds the trackers and sensors.
+
+The simulated participant is part of the simulated world, not of the gateway: a
+``SimulatedLeader`` pushes on the CMO's handles toward the goal it is shown, and the goal
+comes from outside the gateway — the experiment server's headset stream (``task_goal`` on
+its XPUB, ``--goal-from``) when paced, or a scripted operator (``gateway.sim.operator``)
+in unpaced runs.
+
+Lockstep. The simulated devices here run without threads: ``SimWorld.step(now)`` brings
+every device and the plant to the loop's clock before each tick, so the same code runs
+paced (real clock) and unpaced (a simulated clock, faster than real time, deterministic
+for a seed). The drivers' own blocking waits (connect, enable) are turned into
+``SimWorld.idle`` — time passes for the simulated world too — by the small ``Lockstep*``
+subclasses below, which otherwise run the drivers' and simulators' code unchanged.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+import zmq
+
+from gateway.config import STIFFNESS_PRESETS, LeaderParams, MracGains, PlantParams, StiffnessPreset
+from gateway.drivers.base import Clock, Status
+from gateway.drivers.config import HardwareConfig, NetFtConfig, OdriveConfig, PneumaticConfig
+from gateway.drivers.netft import NetFtSensor
+from gateway.drivers.netft_sim import NetFtSimulator
+from gateway.drivers.odrive import OdriveAxes, to_message
+from gateway.drivers.odrive_sim import OdriveSimulator
+from gateway.drivers.pneumatic import MavlinkPressureLink
+from gateway.drivers.pneumatic_sim import PressureControllerSim
+from gateway.drivers.poses import SimulatedPoseSource
+from gateway.kinematics.frames import Pose, Twist2D, tracker_pose_from_body
+from gateway.kinematics.swerve import forward_kinematics, steer_angle_from_turns, wheel_speed_from_turns
+from gateway.loop import Devices, LoopConfig, Wiring
+from gateway.sim.leader import LeaderAction, SimulatedLeader
+from gateway.sim.plant import PlanarPlant, PlantState
+from protocols import netft as rdt
+from protocols import odrive_can as oc
+from protocols import pneumatic as pn
+from protocols.codec import Inbox
+from protocols.transport import STREAM_OPTIONS, make_socket
+
+__all__ = ["CanCapture", "GoalSubscriber", "SimWorld", "build_sim"]
+
+log = logging.getLogger("comanip.gateway.sim")
+
+Idle = Callable[[float], None]
+GoalSource = Callable[[int], Pose | None]
+
+#: Command ids the host sends (what a trace of the gateway's output keeps).
+HOST_COMMANDS = frozenset({oc.CmdId.ESTOP, oc.CmdId.SET_AXIS_STATE, oc.CmdId.SET_CONTROLLER_MODE,
+                           oc.CmdId.SET_INPUT_POS, oc.CmdId.SET_INPUT_VEL, oc.CmdId.SET_LIMITS,
+                           oc.CmdId.CLEAR_ERRORS})
+
+
+# -- ODrive nodes in lockstep ---------------------------------------------------------------
+
+class LockstepOdriveSimulator(OdriveSimulator):
+    """``OdriveSimulator`` stepped by the world (``step_to``) instead of its own thread."""
+
+    def start(self) -> LockstepOdriveSimulator:
+        if self._bus is not None:
+            return self
+        self._bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
+        now = self._clock()
+        self._last_step_ns = now
+        for i, node in enumerate(self._nodes.values()):
+            node.last_feed_ns = now
+            node.next_heartbeat_ns = now + (i * self._hb_ns) // max(1, len(self._nodes))
+            node.next_encoder_ns = now + (i * self._enc_ns) // max(1, len(self._nodes))
+        return self
+
+    def stop(self) -> None:
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def step_to(self, now: int) -> None:
+        """Take the host's frames, advance the motors to `now`, send what is due."""
+        bus = self._bus
+        if bus is None:
+            return
+        msg = bus.recv(timeout=0.0)
+        while msg is not None:
+            with self._lock:
+                replies = self._handle(msg, now)
+            for frame in replies:
+                bus.send(to_message(frame))
+            msg = bus.recv(timeout=0.0)
+        with self._lock:
+            self._step(now)
+            out = self._cyclic(now)
+        for frame in out:
+            bus.send(to_message(frame))
+
+
+class LockstepOdriveAxes(OdriveAxes):
+    """The real ODrive driver on a private virtual channel; its waits let the world run."""
+
+    def __init__(self, config: OdriveConfig, *, clock: Clock, idle: Idle) -> None:
+        super().__init__(config, clock=clock)
+        self._channel = f"{config.channel}/lockstep-{id(self):x}"
+        self.simulator = LockstepOdriveSimulator.from_config(config, channel=self._channel, clock=clock)
+        self._idle = idle
+
+    @property
+    def channel(self) -> str:
+        return self._channel
+
+    def _connect(self) -> Status:
+        self.simulator.start()
+        return super()._connect()
+
+    def _close(self) -> None:
+        try:
+            super()._close()
+        finally:
+            self.simulator.stop()
+
+    def _drain(self, block_s: float = 0.0) -> None:
+        if block_s > 0:
+            self._idle(block_s)
+        super()._drain(0.0)
+
+
+# -- Net F/T boxes in lockstep ----------------------------------------------------------------
+
+class LockstepNetFtSimulator(NetFtSimulator):
+    """``NetFtSimulator`` stepped by the world: answers requests, streams records when due."""
+
+    def start(self) -> LockstepNetFtSimulator:
+        if self._sock is None:
+            import socket
+
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._sock.bind((self._host, self._port))
+            self._sock.setblocking(False)
+            self._next_ns = self._clock()
+        return self
+
+    def stop(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def step_to(self, now: int) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        self._handle_requests(sock)
+        if now < self._next_ns:
+            return
+        self._next_ns = self._next_ns + self._period_ns if now - self._next_ns < self._period_ns else now + self._period_ns
+        if self._client is None or self._paused.is_set():
+            return
+        self._rdt_seq = (self._rdt_seq + 1) % 2**32
+        self._ft_seq = (self._ft_seq + 7000 * self._period_ns // 1_000_000_000) % 2**32
+        record = rdt.RdtRecord(self._rdt_seq, self._ft_seq, self.status, self._counts(now))  # type: ignore[arg-type]
+        if self._remaining is not None:
+            self._remaining -= 1
+            if self._remaining <= 0:
+                self._client = None
+        try:
+            sock.sendto(rdt.encode_record(record), self._client or ("127.0.0.1", 9))
+            self.sent += 1
+        except OSError:
+            pass
+
+
+class LockstepNetFtSensor(NetFtSensor):
+    """The real RDT client against a lockstep box on loopback."""
+
+    def __init__(self, config: NetFtConfig, name: str, *, clock: Clock, idle: Idle,
+                 wrench_source: Callable[[int], Sequence[float]]) -> None:
+        super().__init__(config, name, clock=clock)
+        self.simulator = LockstepNetFtSimulator(self.calibration, wrench_source, rate_hz=config.sim_rate_hz, clock=clock)
+        self._idle = idle
+
+    def _connect(self) -> Status:
+        self.simulator.start()
+        self._address = self.simulator.address
+        return super()._connect()
+
+    def _close(self) -> None:
+        try:
+            super()._close()
+        finally:
+            self.simulator.stop()
+
+    def _drain(self, wait_s: float = 0.0) -> None:
+        if wait_s:
+            self._idle(wait_s)
+        super()._drain(0.0)
+
+
+# -- CAN capture ------------------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class CanFrame:
+    t_ns: int  # gateway clock when the capture read it (the tick that sent it)
+    node_id: int
+    cmd: int
+    data: bytes
+
+
+class CanCapture:
+    """A listener on the simulated bus: every host command frame, stamped on the gateway clock."""
+
+    def __init__(self, channel: str, clock: Clock) -> None:
+        self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self._clock = clock
+        self.frames_total = 0
+        self.bytes_total = 0
+
+    def drain(self) -> list[CanFrame]:
+        out: list[CanFrame] = []
+        now = self._clock()
+        msg = self._bus.recv(timeout=0.0)
+        while msg is not None:
+            self.frames_total += 1
+            self.bytes_total += msg.dlc
+            node, cmd = msg.arbitration_id >> oc.CMD_ID_BITS, msg.arbitration_id & 0x1F
+            if cmd in HOST_COMMANDS and not msg.is_remote_frame:
+                out.append(CanFrame(now, node, cmd, bytes(msg.data)))
+            msg = self._bus.recv(timeout=0.0)
+        return out
+
+    def close(self) -> None:
+        self._bus.shutdown()
+
+
+def wheel_velocity(frame: CanFrame) -> float | None:
+    """input_vel of a Set_Input_Vel frame, else None."""
+    if frame.cmd != oc.CmdId.SET_INPUT_VEL:
+        return None
+    return float(np.frombuffer(frame.data[:4], dtype="<f4")[0])
+
+
+# -- the goal the simulated participant sees -----------------------------------------------
+
+class GoalSubscriber:
+    """SUB to the experiment server's headset stream, keeping the newest ``task_goal``."""
+
+    def __init__(self, url: str, *, ctx: zmq.Context | None = None) -> None:
+        self._own_ctx = ctx is None
+        self._ctx = ctx or zmq.Context()
+        self._sock = make_socket(self._ctx, zmq.SUB, STREAM_OPTIONS)
+        self._sock.setsockopt(zmq.SUBSCRIBE, b"task_goal")
+        self._sock.connect(url)
+        self._inbox = Inbox("sim.goal", expected=frozenset({"task_goal"}))
+        self.goal: Pose | None = None
+        self.task: str | None = None
+
+    def __call__(self, now_ns: int) -> Pose | None:
+        while True:
+            try:
+                _topic, data = self._sock.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return self.goal
+            except ValueError:
+                continue
+            msg = self._inbox.accept(data, peer="headset-stream")
+            if msg is None:
+                continue
+            goal = msg.payload["goal"]
+            self.task = msg.payload["task"]
+            if goal is None:
+                self.goal = None
+            else:
+                p, o = goal["pose"]["position"], goal["pose"]["orientation"]
+                self.goal = Pose(np.array([p["x"], p["y"], p["z"]]), np.array([o["x"], o["y"], o["z"], o["w"]]))
+
+    def close(self) -> None:
+        self._sock.close(0)
+        if self._own_ctx:
+            self._ctx.term()
+
+
+# -- the world ---------------------------------------------------------------------------------
+
+@dataclass
+class SimWorld:
+    """Plant + participant + simulated devices, brought to the loop's time by ``step``."""
+
+    clock: Any  # gateway.loop.RealClock | SimClock
+    config: HardwareConfig
+    loop_config: LoopConfig
+    plant: PlanarPlant
+    leader: SimulatedLeader
+    goal_source: GoalSource
+    odrive: LockstepOdriveSimulator
+    netft: dict[str, LockstepNetFtSimulator]
+    steppers: list[Callable[[int], None]] = field(default_factory=list)  # pressure, poses
+    on_step: list[Callable[[int], None]] = field(default_factory=list)  # e.g. the scripted operator
+    capture: CanCapture | None = None
+    pressure: PressureControllerSim | None = None
+    _last_ns: int | None = None
+    _action: LeaderAction | None = None
+    goal: Pose | None = None
+
+    def step(self, now_ns: int) -> None:
+        """Advance the simulated world to `now_ns` (a no-op if time has not moved)."""
+        for hook in self.on_step:
+            hook(now_ns)
+        self.odrive.step_to(now_ns)
+        if self.pressure is not None:
+            chambers = [p for joint in self.pressure.pressures() for p in joint]
+            preset = self.stiffness_from_pressure(sum(chambers) / len(chambers) / 1000.0)
+            if preset is not self.plant.preset:
+                self.plant.set_stiffness(preset)
+        if self._last_ns is not None and now_ns > self._last_ns:
+            dt = (now_ns - self._last_ns) / 1e9
+            self.goal = self.goal_source(now_ns)
+            st = self.plant.state
+            self._action = self.leader.step(self.goal, st.cmo_pose, st.cmo_velocity, now_ns, dt)
+            self.plant.step(self._base_twist(), self._action.force, self._action.torque, dt)
+        self._last_ns = now_ns if self._last_ns is None else max(self._last_ns, now_ns)
+        for sim in self.netft.values():
+            sim.step_to(now_ns)
+        for stepper in self.steppers:
+            stepper(now_ns)
+
+    def idle(self, seconds: float) -> None:
+        """A driver waits: time passes (really, or on the simulated clock) and the world follows."""
+        self.clock.sleep(seconds)
+        self.step(self.clock.now_ns())
+
+    @property
+    def state(self) -> PlantState:
+        return self.plant.state
+
+    @property
+    def action(self) -> LeaderAction | None:
+        return self._action
+
+    def _base_twist(self) -> Twist2D:
+        """What the simulated wheels and castors actually do, as a base twist (least squares)."""
+        geom = self.loop_config.swerve
+        axes = {a.node_id: a for a in self.odrive.snapshot().values()}
+        by_name = {a.name: a.node_id for a in self.config.odrive.axes}
+        angles, speeds = [], []
+        for m in geom.modules:
+            wheel = next(a for a in self.config.odrive.axes if a.module == m.name and a.role == "wheel")
+            steer = next(a for a in self.config.odrive.axes if a.module == m.name and a.role == "steer")
+            angles.append(steer_angle_from_turns(axes[by_name[steer.name]].pos, m, geom))
+            speeds.append(wheel_speed_from_turns(axes[by_name[wheel.name]].vel, m, geom))
+        return forward_kinematics(angles, speeds, geom)
+
+    # -- sensor feeds (the plant seen through each device) --------------------------------
+    def handle_wrench(self, share: float) -> Callable[[int], Sequence[float]]:
+        """One handle sensor: `share` of the participant's force, in the CMO frame."""
+        def source(_t_ns: int) -> Sequence[float]:
+            st = self.plant.state
+            fx, fy = st.human_force
+            local = st.cmo_pose.rotation.T @ np.array([fx, fy, 0.0])
+            return (share * local[0], share * local[1], share * local[2], 0.0, 0.0, share * st.human_torque)
+        return source
+
+    def robot_wrench(self, _t_ns: int) -> Sequence[float]:
+        st = self.plant.state
+        local = st.cmo_pose.rotation.T @ np.array([st.arm_force[0], st.arm_force[1], 0.0])
+        return (float(local[0]), float(local[1]), float(local[2]), 0.0, 0.0, 0.0)
+
+    def stiffness_from_pressure(self, mean_kpa: float) -> StiffnessPreset:
+        """The arm's stiffness follows its bias pressure: the nearest preset to the mean chamber pressure."""
+        return min(STIFFNESS_PRESETS.values(), key=lambda p: abs(p.p_bias_kpa - mean_kpa))
+
+    def close(self) -> None:
+        if self.capture is not None:
+            self.capture.close()
+
+
+def _seed_rng(seed: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(seed))
+
+
+def build_sim(hw: HardwareConfig, loop_config: LoopConfig, clock: Any, *, goal_source: GoalSource,
+              seed: int = 0, leader: LeaderParams | None = None, plant: PlantParams | None = None,
+              capture_can: bool = False, joint_tracker_hz: float = 25.0) -> tuple[Devices, Wiring, SimWorld]:
+    """The gateway's devices on simulated hardware, and the world that moves them."""
+    if not hw.simulated:
+        raise ValueError("build_sim needs a configuration whose back ends are all simulated (the *_sim ones); "
+                         "this one names real hardware")
+    plant_params = plant or PlantParams(arm=loop_config.arm, cmo=loop_config.cmo, trackers=loop_config.trackers)
+    q_rest = MracGains().q_ref
+    the_plant = PlanarPlant(plant_params, STIFFNESS_PRESETS["medium"], q_rest)
+    world_ref: list[SimWorld] = []
+
+    def idle(seconds: float) -> None:
+        world_ref[0].idle(seconds)
+
+    motors = LockstepOdriveAxes(hw.odrive, clock=clock, idle=idle)
+    sensors: dict[str, LockstepNetFtSensor] = {}
+    world = SimWorld(clock, hw, loop_config, the_plant, SimulatedLeader(leader or LeaderParams(), _seed_rng(seed)),
+                     goal_source, motors.simulator, {})
+    world_ref.append(world)
+    shares = {name: 1.0 / len(loop_config.handle_sensors) for name in loop_config.handle_sensors}
+    for s in hw.netft.sensors:
+        source = world.handle_wrench(shares[s.name]) if s.name in shares else world.robot_wrench
+        sensors[s.name] = LockstepNetFtSensor(hw.netft, s.name, clock=clock, idle=idle, wrench_source=source)
+        world.netft[s.name] = sensors[s.name].simulator
+    pressure, poses = _pressure_and_poses(hw, clock, idle, world, joint_tracker_hz)
+    if capture_can:
+        world.capture = CanCapture(motors.channel, clock)
+    devices = Devices(motors=motors, pressure=pressure, force=sensors, poses=poses)
+    return devices, Wiring.from_hardware(hw), world
+
+
+def _pressure_and_poses(hw: HardwareConfig, clock: Any, idle: Idle, world: SimWorld,
+                        joint_tracker_hz: float) -> tuple[LockstepPressureLink, SimulatedPoseSource]:
+    pressure = LockstepPressureLink(hw.pneumatic, clock=clock, idle=idle)
+    world.pressure = pressure.simulator
+    world.steppers.append(pressure.simulator.step_to)
+    feed = _TrackerFeed(world, joint_tracker_hz)
+    poses = SimulatedPoseSource(hw.poses, clock=clock, pose_source=feed)
+    return pressure, poses
+
+
+class _TrackerFeed:
+    """What the simulated VIVE trackers see: the plant's bodies through the tracker offsets.
+
+    Base and end-effector trackers every read. The link trackers (mounted square to the
+    disks they sit between) need the arm's joint angles, which the plant solves by inverse
+    kinematics; that is the dearest part of a simulated tick, so they update at
+    ``joint_tracker_hz`` (a tracker left out of a read keeps its older time stamp). The
+    two CMO trackers sit 0.2 m either side of the CMO centre.
+    """
+
+    def __init__(self, world: SimWorld, joint_tracker_hz: float) -> None:
+        self._world = world
+        self._period_ns = int(1e9 / joint_tracker_hz)
+        self._next_ns = 0
+
+    def __call__(self, now_ns: int) -> dict[str, Pose]:
+        w = self._world
+        st = w.plant.state
+        offsets = w.loop_config.trackers
+        out = {
+            w.loop_config.base_tracker: tracker_pose_from_body(st.base_pose, offsets.base),
+            w.loop_config.ee_tracker: tracker_pose_from_body(st.ee_pose, offsets.end_effector),
+            "cmo_left": st.cmo_pose * Pose(np.array([0.0, 0.2, 0.05]), np.array([0.0, 0.0, 0.0, 1.0])),
+            "cmo_right": st.cmo_pose * Pose(np.array([0.0, -0.2, 0.05]), np.array([0.0, 0.0, 0.0, 1.0])),
+        }
+        if now_ns >= self._next_ns:
+            self._next_ns = now_ns + self._period_ns
+            tp = w.plant.tracker_poses()
+            for name, tip in zip(w.loop_config.link_trackers, tp.joint_tips, strict=False):
+                out[name] = tip
+        return out
+
+
+class LockstepPressureLink(MavlinkPressureLink):
+    """The real MAVLink pressure link against ``PressureControllerSim`` stepped by the world."""
+
+    def __init__(self, config: PneumaticConfig, *, clock: Clock, idle: Idle) -> None:
+        key = config.signing_key(None) or os.urandom(pn.KEY_LEN)  # a fresh shared key per run
+        super().__init__(config, clock=clock, key=key)
+        self.simulator = PressureControllerSim(
+            key, joints=len(config.joints), system_id=config.controller_system_id,
+            component_id=config.controller_component_id, max_pressure_pa=config.max_pressure_pa,
+            sim=config.sim, port=config.controller_port, clock=clock)
+        self._idle = idle
+
+    def _connect(self) -> Status:
+        self.simulator.start(threaded=False)
+        self._address = self.simulator.address
+        return super()._connect()
+
+    def _close(self) -> None:
+        try:
+            super()._close()
+        finally:
+            self.simulator.stop()
+
+    def _drain(self, wait_s: float = 0.0) -> None:
+        if wait_s:
+            self._idle(wait_s)
+        super()._drain(0.0)
