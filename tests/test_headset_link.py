@@ -306,6 +306,21 @@ def test_dropped_headset_is_detected_and_a_rejoin_restores_it(link, sim):
     assert link.is_live("headset-1")
 
 
+def test_hello_on_a_new_connection_reports_the_old_one_dropped_first(link, sim):
+    pump = Pump(link, sim)
+    pump.event(HeadsetConnected, "headset-1")
+    again = make_sim(link, "headset-1")  # the app restarted faster than its old connection died
+    try:
+        pump.sims = [again]
+        pump.event(HeadsetRejoined, "headset-1")
+        kinds = [(type(e).__name__, getattr(e, "reason", None)) for e in pump.events
+                 if not isinstance(e, ClockEstimated)]
+        assert kinds == [("HeadsetConnected", None), ("HeadsetDropped", "reconnected"), ("HeadsetRejoined", None)]
+        pump.until(lambda: again.welcomed, "welcome on the new connection")
+    finally:
+        again.close(goodbye=False)
+
+
 def test_silent_app_is_dropped_by_heartbeat_timeout_and_comes_back_by_itself(link, sim):
     pump = Pump(link, sim)
     pump.event(HeadsetConnected, "headset-1")
@@ -339,8 +354,8 @@ def test_headset_sim_process_killed_with_sigkill_is_dropped_and_a_new_one_rejoin
         procs.append(_spawn_sim(link, "headset-proc"))
         pump.event(HeadsetRejoined, "headset-proc")
         procs[1].send_signal(signal.SIGTERM)  # a clean exit says goodbye
-        out, err = procs[1].communicate(timeout=WAIT_S)
         pump.event(HeadsetDropped, "headset-proc", reason="goodbye")
+        out, err = procs[1].communicate(timeout=WAIT_S)
         assert procs[1].returncode == 0, err.decode()
         text = out.decode()
         assert "welcomed by experiment-server" in text and "task_goal" in text and "t_xy++" in text
@@ -533,9 +548,11 @@ def test_headset_sim_cli_with_keys_drops_and_rejoins_by_itself(keys, tmp_path):
     try:
         pump = Pump(link)
         pump.event(HeadsetConnected, "headset-1")
-        pump.event(HeadsetDropped, "headset-1", reason="disconnected")
+        # "reconnected" when the new hello lands in the same poll round as the old connection's end.
+        assert pump.event(HeadsetDropped, "headset-1").reason in ("disconnected", "reconnected")
         pump.event(HeadsetRejoined, "headset-1")
         proc.send_signal(signal.SIGTERM)
+        pump.event(HeadsetDropped, "headset-1", reason="goodbye")
         out, err = proc.communicate(timeout=WAIT_S)
         assert proc.returncode == 0, err.decode()
         assert "(CURVE)" in out.decode() and link.stats().curve_refused == 0

@@ -340,7 +340,8 @@ class HeadsetSim:
     def close(self, goodbye: bool = True, *, wait_ms: float = 500.0) -> None:
         """Leave; with `goodbye`, say so and wait (up to wait_ms) for the ack, because
         LINGER 0 would otherwise discard the goodbye with the socket."""
-        if goodbye and self._dealer is not None and self.welcomed:
+        if goodbye and self._dealer is not None:
+            # Even if our welcome is still in flight: the server ignores a goodbye it cannot place.
             sent = self.send("goodbye", {"client_id": self.client_id, "reason": "simulator closed"})
             end = time.monotonic() + wait_ms / 1000.0
             while sent is not None and sent.seq not in self.acks and time.monotonic() < end:

@@ -82,7 +82,8 @@ class HeadsetConnected:
 
 @dataclass(frozen=True, slots=True)
 class HeadsetDropped:
-    """A welcomed headset is gone: reason is disconnected, heartbeat_timeout, goodbye or unroutable."""
+    """A welcomed headset is gone: reason is disconnected, heartbeat_timeout, goodbye, reconnected
+    (a new connection said hello first) or replaced (its connection took another client_id)."""
 
     client_id: str
     reason: str
@@ -90,9 +91,8 @@ class HeadsetDropped:
 
 @dataclass(frozen=True, slots=True)
 class HeadsetRejoined:
-    """A headset seen before said hello again. May come without a Dropped first when the
-    headset reconnected faster than its drop was noticed; either way it now has the cached
-    stream state again."""
+    """A headset seen before said hello again; it has the cached stream state again. Always
+    follows a HeadsetDropped (reason "reconnected" if it came back before its loss was noticed)."""
 
     client_id: str
 
@@ -372,7 +372,8 @@ class HeadsetLink:
             if sub[:1] == b"\x01":
                 self._replay(sub[1:])
         while self._pending_drops:
-            self._drop(self._pending_drops.pop(), "unroutable", events)
+            # The ROUTER has no pipe for it any more: its connection closed before the monitor said so.
+            self._drop(self._pending_drops.pop(), "disconnected", events)
         self._run_timers(self._clock_ns(), events)
 
     def _replay(self, prefix: bytes) -> None:
@@ -438,10 +439,10 @@ class HeadsetLink:
             old.last_seen_ns = now  # a repeated hello (client retry): answer again, nothing new happened
             self._send_client(old, "welcome", self._welcome(True, version, ""))
             return
-        if old is not None:
-            self._by_identity.pop(old.identity, None)
-            if old.live:
-                log.info("headset link: %s is back on a new connection before its drop was noticed", cid)
+        if old is not None and old.live:
+            # Back on a new connection before the old one's loss was noticed: report the drop
+            # first, so every HeadsetRejoined follows a HeadsetDropped.
+            self._drop(old, "reconnected", events)
         other = self._by_identity.get(identity)
         if other is not None and other.client_id != cid:  # one connection renamed itself
             self._drop(other, "replaced", events)
