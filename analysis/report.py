@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import html
 import math
+import re
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -160,15 +161,21 @@ def collect(session: SessionData, options: AnalysisOptions, into: Collected) -> 
     into.survey += session.survey
 
 
-def build_tables(c: Collected, options: AnalysisOptions) -> tuple[list[Table], dict[str, dict[str, Sample]]]:
+def _slug(name: str) -> str:
+    """A condition name made safe for a file name."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "_"
+
+
+def build_tables(
+    c: Collected, options: AnalysisOptions, ref: dict[str, dict[str, list[float]]] | None
+) -> tuple[list[Table], dict[str, dict[str, Sample]]]:
     """Every table, and the per-metric samples (group -> task -> values) the figures use."""
     conditions = sorted({r.condition for r in c.results})
     by_cond = {m: {cond: metric_sample([r for r in c.results if r.condition == cond], m) for cond in conditions}
                for m in METRICS}  # fmt: skip
     tables: list[Table] = [counts_table(c.results, c.no_path)]
     plotted: dict[str, dict[str, Sample]] = {m: dict(by_cond[m]) for m in COMPARED_METRICS}
-    if options.reference is not None:
-        ref = load_reference(options.reference)
+    if ref is not None:
         ours = {m: metric_sample(c.results, m) for m in METRICS}
         for m in COMPARED_METRICS:
             if m in ref:
@@ -182,7 +189,7 @@ def build_tables(c: Collected, options: AnalysisOptions) -> tuple[list[Table], d
         a, b = options.compare
         for m in COMPARED_METRICS:
             tables.append(comparison_table(m, a, by_cond[m].get(a, {}), b, by_cond[m].get(b, {}),
-                                           f"compare_{a}_{b}_{m}"))  # fmt: skip
+                                           f"compare_{_slug(a)}_{_slug(b)}_{m}"))  # fmt: skip
     for m in METRICS:
         tables.append(descriptive_table(m, by_cond[m], f"{m}_by_condition"))
     vx = {cond: np.concatenate(v) for cond, v in sorted(c.vx.items())}
@@ -329,6 +336,7 @@ def write_report(
 
 def analyze(paths: Iterable[str | Path], out_dir: str | Path, options: AnalysisOptions = AnalysisOptions()) -> AnalysisOutput:
     """Find, read and reduce the sessions, then write every table, figure and the report."""
+    ref = load_reference(options.reference) if options.reference is not None else None  # fail before the long part
     dirs, notes = find_sessions(paths)
     c = Collected(problems=list(notes))
     wants = None if options.all_sets else (lambda tr: tr.counts_for_analysis)
@@ -337,7 +345,7 @@ def analyze(paths: Iterable[str | Path], out_dir: str | Path, options: AnalysisO
     if c.sessions_used == 0:
         raise AnalysisError("nothing could be analysed:\n  " + "\n  ".join(c.problems or ["no session folders given"]))
     _check_compare(c, options)
-    tables, plotted = build_tables(c, options)
+    tables, plotted = build_tables(c, options, ref)
     out = Path(out_dir)
     (out / "tables").mkdir(parents=True, exist_ok=True)
     (out / "figures").mkdir(parents=True, exist_ok=True)
