@@ -148,6 +148,7 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    port.start()
     try:
         faults = loop.connect()
         print(f"gateway: command tcp://{args.bind}:{port.command_port} state tcp://{args.bind}:{port.state_port} "

@@ -18,6 +18,7 @@ so a server may retry a command whose ack it lost.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -102,7 +103,15 @@ class _Peer:
 
 
 class CommandPort:
-    """Bind both sockets; `service` reads (optionally waiting), the loop acks and publishes."""
+    """Bind both sockets; the loop takes commands, acks them and publishes state.
+
+    Paced, ``start()`` runs the command socket on its own I/O thread, so a heartbeat is
+    stamped when it arrives and a clock ping is answered at once even while the loop is
+    busy (an ODrive ``enable()`` waits up to half a second for its axes): the deadman then
+    judges the server on its real silence, not on how long the loop was away. Unpaced (a
+    simulated clock), the owner calls ``service()`` itself between ticks. Either way the
+    ROUTER is touched by one thread only; acks from the loop reach it over an inproc pair.
+    """
 
     def __init__(self, config: PortConfig, *, clock_ns: Callable[[], int] = time.monotonic_ns,
                  ctx: zmq.Context | None = None, logger: logging.Logger = log) -> None:
@@ -128,7 +137,13 @@ class CommandPort:
         self._poller.register(self._router, zmq.POLLIN)
         self._poller.register(self._monitor.socket, zmq.POLLIN)
         self._inbox = Inbox("gateway.commands", expected=_EXPECTED, logger=logger)
-        self._out = Encoder(clock_ns)
+        self._out = Encoder(clock_ns)  # replies on the command link (its own sequence)
+        self._out_state = Encoder(clock_ns)  # the state stream (its own sequence)
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._ack_tx: zmq.Socket | None = None
+        self._ack_rx: zmq.Socket | None = None
         self._owner: _Peer | None = None
         self.last_heartbeat_ns: int | None = None
         self.heartbeats = 0
@@ -142,6 +157,27 @@ class CommandPort:
     def owner(self) -> str | None:
         return self._owner.client_id if self._owner else None
 
+    @property
+    def threaded(self) -> bool:
+        return self._thread is not None
+
+    def start(self) -> None:
+        """Serve the command socket on an I/O thread (paced runs)."""
+        if self._thread is not None:
+            return
+        name = f"inproc://gateway-acks-{id(self):x}"
+        self._ack_rx = self._ctx.socket(zmq.PAIR)
+        self._ack_rx.bind(name)
+        self._ack_tx = self._ctx.socket(zmq.PAIR)
+        self._ack_tx.connect(name)
+        self._poller.register(self._ack_rx, zmq.POLLIN)
+        self._thread = threading.Thread(target=self._serve, name="gateway-command-port", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stopping.is_set():
+            self.service(0.05)
+
     # -- reading ----------------------------------------------------------------------
     def service(self, timeout_s: float = 0.0) -> int:
         """Handle what has arrived, waiting up to `timeout_s` for the first message; returns count."""
@@ -149,6 +185,10 @@ class CommandPort:
         events = dict(self._poller.poll(max(0, int(timeout_s * 1000))))
         if self._monitor.socket in events:
             self._link_events()
+        if self._ack_rx is not None:
+            while self._ack_rx.poll(0):
+                identity, data = self._ack_rx.recv_multipart()
+                self._send(identity, data)
         while True:
             try:
                 frames = self._router.recv_multipart(zmq.NOBLOCK, copy=False)
@@ -162,7 +202,8 @@ class CommandPort:
             self._handle(frames[0].bytes, frames[1])
 
     def take_commands(self) -> list[CommandRequest]:
-        out, self._pending = self._pending, []
+        with self._lock:
+            out, self._pending = self._pending, []
         return out
 
     def _now(self) -> int:
@@ -196,11 +237,13 @@ class CommandPort:
         elif msg.type == "gateway_command":
             p = msg.payload
             self.last_heartbeat_ns = now  # any message from the server shows it is alive
-            cached = self._acks.get((identity, p["command_id"]))
+            with self._lock:
+                cached = self._acks.get((identity, p["command_id"]))
+                if cached is None:
+                    self._pending.append(CommandRequest(p["command_id"], p["command"], p["condition"], p["reason"],
+                                                        identity, now))
             if cached is not None:
-                send_routed(self._router, identity, [cached])
-                return
-            self._pending.append(CommandRequest(p["command_id"], p["command"], p["condition"], p["reason"], identity, now))
+                self._send(identity, cached)
 
     def _hello(self, identity: bytes, frame: zmq.Frame, msg: Message, now: int) -> None:
         p = msg.payload
@@ -224,7 +267,8 @@ class CommandPort:
         if self._owner is None or self._owner.identity != identity:
             self._log.info("gateway.commands: %s (%s) now commands the robot%s", p["client_id"], p["software"],
                            " (CURVE)" if self.curve else "")
-            self._acks.clear()
+            with self._lock:
+                self._acks.clear()
         self._owner = _Peer(identity, p["client_id"], frame_fd(frame), version)
         self.last_heartbeat_ns = now
 
@@ -242,17 +286,22 @@ class CommandPort:
 
     # -- writing ----------------------------------------------------------------------
     def ack(self, request: CommandRequest, ok: bool, reason: str, supervisor: str) -> None:
+        """Answer one command (from the loop's thread)."""
         self.supervisor_state = supervisor
         data = self._encode("gateway_ack", {"command_id": request.command_id, "command": request.command[:32],
                                             "ok": ok, "reason": reason[:256], "supervisor": supervisor})
-        self._acks[(request.peer, request.command_id)] = data
-        while len(self._acks) > _ACK_CACHE:
-            self._acks.popitem(last=False)
-        self._send(request.peer, data)
+        with self._lock:
+            self._acks[(request.peer, request.command_id)] = data
+            while len(self._acks) > _ACK_CACHE:
+                self._acks.popitem(last=False)
+        if self._ack_tx is not None:
+            self._ack_tx.send_multipart([request.peer, data])
+        else:
+            self._send(request.peer, data)
 
     def publish(self, type_name: str, payload: dict[str, Any]) -> None:
         """One message on the state stream (never blocks: a slow subscriber loses old frames)."""
-        data = self._encode(type_name, payload)
+        data = self._out_state.encode(type_name, payload)
         try:
             self._pub.send_multipart([type_name.encode(), data], flags=zmq.NOBLOCK)
         except zmq.Again:
@@ -262,7 +311,8 @@ class CommandPort:
         self._send(identity, self._encode(type_name, payload))
 
     def _encode(self, type_name: str, payload: dict[str, Any]) -> bytes:
-        return self._out.encode(type_name, payload)
+        with self._lock:
+            return self._out.encode(type_name, payload)
 
     def _send(self, identity: bytes, data: bytes) -> None:
         problem = send_routed(self._router, identity, [data])
@@ -274,6 +324,13 @@ class CommandPort:
         return dict(self._inbox.rejected)
 
     def close(self) -> None:
+        if getattr(self, "_thread", None) is not None:
+            self._stopping.set()
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        for pair in (getattr(self, "_ack_tx", None), getattr(self, "_ack_rx", None)):
+            if pair is not None:
+                pair.close(0)
         monitor = getattr(self, "_monitor", None)
         if monitor is not None:
             monitor.close()

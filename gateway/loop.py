@@ -699,7 +699,7 @@ def run(loop: GatewayLoop, clock: RealClock | SimClock, *, world: World | None =
     """
     period_ns = round(1e9 / loop.config.rate_hz)
     stats = RunStats()
-    service = loop.port.service if loop.port is not None else None
+    service = loop.port.service if loop.port is not None and not loop.port.threaded else None
     next_ns = clock.now_ns()
     end_ns = None if duration_s is None else next_ns + int(duration_s * 1e9)
     last_ns: int | None = None

@@ -290,7 +290,7 @@ def detect_faults(health: Health, limits: SupervisorLimits, now_ns: int, state: 
     faults: list[Fault] = []
     age = _age_s(now_ns, health.server_heartbeat_ns)
     if age > limits.deadman_timeout_s:
-        detail = "no heartbeat from the experiment server yet" if health.server_heartbeat_ns is None else \
+        detail = "no heartbeat from the experiment server (none yet, or its link closed)" if health.server_heartbeat_ns is None else \
             f"no server heartbeat for {age:.3f} s (> {limits.deadman_timeout_s:.3f} s)"
         faults.append(Fault(FaultCode.DEADMAN, detail))
     for name, stamp in sorted(health.pose_stamps_ns.items()):

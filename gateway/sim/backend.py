@@ -313,6 +313,8 @@ class SimWorld:
     on_step: list[Callable[[int], None]] = field(default_factory=list)  # e.g. the scripted operator
     capture: CanCapture | None = None
     pressure: PressureControllerSim | None = None
+    occluded: set[str] = field(default_factory=set)  # test hook: trackers the lighthouses cannot see
+    extra_force: tuple[float, float] = (0.0, 0.0)  # test hook: an extra push at the handles, world, N
     _last_ns: int | None = None
     _action: LeaderAction | None = None
     goal: Pose | None = None
@@ -332,7 +334,8 @@ class SimWorld:
             self.goal = self.goal_source(now_ns)
             st = self.plant.state
             self._action = self.leader.step(self.goal, st.cmo_pose, st.cmo_velocity, now_ns, dt)
-            self.plant.step(self._base_twist(), self._action.force, self._action.torque, dt)
+            force = (self._action.force[0] + self.extra_force[0], self._action.force[1] + self.extra_force[1])
+            self.plant.step(self._base_twist(), force, self._action.torque, dt)
         self._last_ns = now_ns if self._last_ns is None else max(self._last_ns, now_ns)
         for sim in self.netft.values():
             sim.step_to(now_ns)
@@ -465,7 +468,7 @@ class _TrackerFeed:
             tp = w.plant.tracker_poses()
             for name, tip in zip(w.loop_config.link_trackers, tp.joint_tips, strict=False):
                 out[name] = tip
-        return out
+        return {name: pose for name, pose in out.items() if name not in w.occluded}
 
 
 class LockstepPressureLink(MavlinkPressureLink):
