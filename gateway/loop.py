@@ -693,26 +693,25 @@ def run(loop: GatewayLoop, clock: RealClock | SimClock, *, world: World | None =
         duration_s: float | None = None, should_stop: Callable[[], bool] = lambda: False) -> RunStats:
     """Tick at the loop's rate until `duration_s` (clock time) or `should_stop()`.
 
-    dt handed to the controllers is the nominal period unless a tick was more than half a
-    period off schedule (then the measured time), so the discrete controllers keep one
-    discretisation while the clock jitters.
+    dt handed to the tick is always the nominal period. The discrete controllers keep one
+    discretisation (MRAC's reference model is an exact discretisation, expensive to redo),
+    and after a late tick the caps err on the safe side: the supervisor's acceleration
+    cap and the steering rate limit then allow less change per second, never more.
+    A tick more than a period late resets the schedule instead of bunching ticks to catch up.
     """
     period_ns = round(1e9 / loop.config.rate_hz)
     stats = RunStats()
     service = loop.port.service if loop.port is not None and not loop.port.threaded else None
     next_ns = clock.now_ns()
     end_ns = None if duration_s is None else next_ns + int(duration_s * 1e9)
-    last_ns: int | None = None
+    dt = period_ns / 1e9
     while not should_stop():
         now = clock.now_ns()
         if end_ns is not None and now >= end_ns:
             break
         if world is not None:
             world.step(now)
-        measured = period_ns if last_ns is None else now - last_ns
-        dt = period_ns / 1e9 if abs(measured - period_ns) <= period_ns // 2 else measured / 1e9
         loop.tick(now, dt)
-        last_ns = now
         stats.ticks += 1
         next_ns += period_ns
         if clock.now_ns() > next_ns + period_ns:

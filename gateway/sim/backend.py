@@ -229,7 +229,7 @@ class CanCapture:
         self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self._clock = clock
         self.frames_total = 0
-        self.bytes_total = 0
+        self.bits_total = 0  # on the wire, worst-case bit stuffing (for bus load)
 
     def drain(self) -> list[CanFrame]:
         out: list[CanFrame] = []
@@ -237,7 +237,7 @@ class CanCapture:
         msg = self._bus.recv(timeout=0.0)
         while msg is not None:
             self.frames_total += 1
-            self.bytes_total += msg.dlc
+            self.bits_total += oc.frame_bits(0 if msg.is_remote_frame else msg.dlc)
             node, cmd = msg.arbitration_id >> oc.CMD_ID_BITS, msg.arbitration_id & 0x1F
             if cmd in HOST_COMMANDS and not msg.is_remote_frame:
                 out.append(CanFrame(now, node, cmd, bytes(msg.data)))
@@ -434,6 +434,7 @@ def _pressure_and_poses(hw: HardwareConfig, clock: Any, idle: Idle, world: SimWo
     world.pressure = pressure.simulator
     world.steppers.append(pressure.simulator.step_to)
     feed = _TrackerFeed(world, joint_tracker_hz)
+    world.steppers.append(feed.update)
     poses = SimulatedPoseSource(hw.poses, clock=clock, pose_source=feed)
     return pressure, poses
 
@@ -441,19 +442,21 @@ def _pressure_and_poses(hw: HardwareConfig, clock: Any, idle: Idle, world: SimWo
 class _TrackerFeed:
     """What the simulated VIVE trackers see: the plant's bodies through the tracker offsets.
 
-    Base and end-effector trackers every read. The link trackers (mounted square to the
-    disks they sit between) need the arm's joint angles, which the plant solves by inverse
-    kinematics; that is the dearest part of a simulated tick, so they update at
-    ``joint_tracker_hz`` (a tracker left out of a read keeps its older time stamp). The
-    two CMO trackers sit 0.2 m either side of the CMO centre.
+    Computed when the world steps (so the plant's cost is not billed to the gateway's read)
+    and handed to the pose source on its next read. Base and end-effector trackers every
+    step. The link trackers (mounted square to the disks they sit between) need the arm's
+    joint angles, which the plant solves by inverse kinematics, the dearest part of a
+    simulated tick, so they update at ``joint_tracker_hz``; a tracker left out of a read keeps
+    its older time stamp. The two CMO trackers sit 0.2 m either side of the CMO centre.
     """
 
     def __init__(self, world: SimWorld, joint_tracker_hz: float) -> None:
         self._world = world
         self._period_ns = int(1e9 / joint_tracker_hz)
         self._next_ns = 0
+        self._latest: dict[str, Pose] = {}
 
-    def __call__(self, now_ns: int) -> dict[str, Pose]:
+    def update(self, now_ns: int) -> None:
         w = self._world
         st = w.plant.state
         offsets = w.loop_config.trackers
@@ -468,7 +471,12 @@ class _TrackerFeed:
             tp = w.plant.tracker_poses()
             for name, tip in zip(w.loop_config.link_trackers, tp.joint_tips, strict=False):
                 out[name] = tip
-        return {name: pose for name, pose in out.items() if name not in w.occluded}
+        # Merge: a sample taken while nobody read (a driver's wait) is still the newest one.
+        self._latest.update({name: pose for name, pose in out.items() if name not in w.occluded})
+
+    def __call__(self, _now_ns: int) -> dict[str, Pose]:
+        latest, self._latest = self._latest, {}
+        return latest
 
 
 class LockstepPressureLink(MavlinkPressureLink):

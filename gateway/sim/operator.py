@@ -112,7 +112,8 @@ class SimOperator:
         return verdict.ok
 
     def __call__(self, now: int) -> None:
-        self.loop.feed_local_heartbeat(now)
+        if self.loop.port is None:  # with a command port, a real client's heartbeats feed the deadman
+            self.loop.feed_local_heartbeat(now)
         if self._t0 is None:
             self._t0 = now
         p = self.plan

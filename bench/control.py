@@ -1,0 +1,208 @@
+"""Control loop timing and CAN bus load on the simulated robot, and the unpaced simulation's speed.
+
+Run: .venv/bin/python bench/control.py [--seconds 30] [--rates 200 500] [--repeats 3]
+
+Paced runs (real clock, the command port bound on 127.0.0.1 with a client heartbeating at 20 Hz,
+the scripted operator arming and running tasks so the base moves): per tick, the start-to-start
+period, lateness against the schedule, and the loop's compute time (read -> write, excluding the
+simulated world); CAN frames per second on the virtual bus, in both directions, and the bus load
+they would put on the configured bitrate and on the ODrive v3 default of 250 kbit/s (worst-case
+bit stuffing). Baseline in the same run: a bare loop paced the same way that does nothing, which
+is the scheduling floor of this machine. Unpaced: simulated seconds per wall second over
+``--repeats`` runs, against the ideal-driver co-simulation (gateway/sim/episode.py, the same
+controllers and plant with no drivers or wire protocols) measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import zmq  # noqa: E402
+
+from gateway.command_port import CommandPort, PortConfig  # noqa: E402
+from gateway.config import Condition, DeadbandShape, ReferencePoint  # noqa: E402
+from gateway.drivers.config import load_hardware_config  # noqa: E402
+from gateway.loop import GatewayLoop, LoopConfig, RealClock, SimClock, run  # noqa: E402
+from gateway.sim.backend import build_sim  # noqa: E402
+from gateway.sim.episode import CoSimulation  # noqa: E402
+from gateway.sim.operator import OperatorPlan, SimOperator, parse_tasks  # noqa: E402
+from protocols.codec import Encoder  # noqa: E402
+from gateway.kinematics.frames import Pose  # noqa: E402
+
+HW = load_hardware_config()
+CONDITION = {"name": "bench", "stiffness_preset": "medium", "reference_point": "cmo_centre", "k_p": 1.0,
+             "deadband_shape": "circular", "deadband_m": 0.05, "v_max_mps": 0.5}
+TASKS = parse_tasks(["t_x+", "t_xy--", "t_xy-+", "t_xy++", "t_xy+-", "t_x-", "t_y+", "t_y-"])
+
+
+def pct(values, q):
+    return float(np.percentile(np.asarray(values, dtype=float), q))
+
+
+def heartbeater(port: int, stop: threading.Event) -> None:
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.DEALER)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(f"tcp://127.0.0.1:{port}")
+    enc = Encoder()
+    s.send(enc.encode("hello", {"client_id": "bench", "role": "experiment_server", "min_version": 1,
+                                "max_version": 1, "software": "bench/control.py"}))
+    while not stop.is_set():
+        s.send(enc.encode("heartbeat", {"client_id": "bench", "status": "ok"}))
+        while s.poll(0):
+            s.recv()
+        stop.wait(0.05)
+    s.close(0)
+
+
+def paced(rate: float, seconds: float) -> dict:
+    clock = RealClock()
+    cfg = LoopConfig(rate_hz=rate, swerve=HW.swerve)
+    port = CommandPort(PortConfig(command_port=0, state_port=0), clock_ns=clock.now_ns)
+    port.start()
+    holder = {}
+    devices, wiring, world = build_sim(HW, cfg, clock, goal_source=lambda t: holder["op"].goal(t), capture_can=True)
+    loop = GatewayLoop(devices, wiring, cfg, port=port)
+    op = SimOperator(loop, world, OperatorPlan(condition=CONDITION, tasks=TASKS, pause_s=1.0))
+    holder["op"] = op
+    world.on_step.append(op)
+    starts, compute = [], []
+
+    def listener(r) -> None:
+        starts.append(r.t_ns)
+        compute.append(r.compute_ns)
+
+    def count_frames(_now: int) -> None:
+        world.capture.drain()
+
+    loop.listeners.append(listener)
+    world.on_step.append(count_frames)
+    stop = threading.Event()
+    hb = threading.Thread(target=heartbeater, args=(port.command_port, stop), daemon=True)
+    hb.start()
+    try:
+        loop.connect()
+        stats = run(loop, clock, world=world, duration_s=seconds)
+    finally:
+        stop.set()
+        hb.join()
+        loop.close()
+        world.close()
+        port.close()
+    elapsed = (starts[-1] - starts[0]) / 1e9
+    periods = np.diff(np.asarray(starts)) / 1e6
+    period_ms = 1000.0 / rate
+    lateness = (np.asarray(starts) - starts[0] - np.arange(len(starts)) * period_ms * 1e6) / 1e6
+    return {
+        "rate": rate, "ticks": stats.ticks, "overruns": stats.overruns, "periods": periods,
+        "jitter": np.abs(periods - period_ms), "compute_us": np.asarray(compute) / 1e3,
+        "frames_per_s": world.capture.frames_total / elapsed, "bits_per_s": world.capture.bits_total / elapsed,
+        "tasks_done": len(op.results), "late_ms_final": float(lateness[-1]),
+        "running": op.loop.supervisor.state.value,
+    }
+
+
+def bare(rate: float, seconds: float) -> np.ndarray:
+    """The scheduling floor: the same pacing with an empty tick."""
+    period = int(1e9 / rate)
+    t = time.monotonic_ns()
+    nxt, end, starts = t, t + int(seconds * 1e9), []
+    while True:
+        now = time.monotonic_ns()
+        if now >= end:
+            break
+        starts.append(now)
+        nxt += period
+        while (remaining := (nxt - time.monotonic_ns()) / 1e9) > 0:
+            time.sleep(remaining)
+    return np.abs(np.diff(np.asarray(starts)) / 1e6 - 1000.0 / rate)
+
+
+def unpaced(sim_seconds: float, seed: int) -> tuple[float, float]:
+    """(simulated s per wall s, per CPU s) of the full gateway on the lockstep simulated robot."""
+    clock = SimClock()
+    cfg = LoopConfig(swerve=HW.swerve)
+    holder = {}
+    devices, wiring, world = build_sim(HW, cfg, clock, goal_source=lambda t: holder["op"].goal(t), seed=seed)
+    loop = GatewayLoop(devices, wiring, cfg)
+    op = SimOperator(loop, world, OperatorPlan(condition=CONDITION, tasks=TASKS, pause_s=1.0))
+    holder["op"] = op
+    world.on_step.append(op)
+    loop.connect()
+    w0, c0 = time.perf_counter(), time.process_time()
+    stats = run(loop, clock, world=world, duration_s=sim_seconds)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    loop.close()
+    world.close()
+    return stats.ticks / cfg.rate_hz / wall, stats.ticks / cfg.rate_hz / cpu
+
+
+def ideal(sim_seconds: float, seed: int) -> tuple[float, float]:
+    cond = Condition(k_p=1.0, deadband_shape=DeadbandShape.CIRCULAR, reference_point=ReferencePoint.CMO_CENTRE)
+    sim = CoSimulation(cond, seed)
+    dt = 0.005
+    start = sim.plant.state.cmo_pose
+    w0, c0 = time.perf_counter(), time.process_time()
+    goal = Pose(start.position + np.array([1.0, 0.0, 0.0]), start.quaternion)
+    for _ in range(int(sim_seconds / dt)):
+        sim.step(goal, dt)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    return sim_seconds / wall, sim_seconds / cpu
+
+
+def fmt(label: str, values, unit: str) -> str:
+    return (f"  {label:32s} p50 {pct(values, 50):8.3f}  p99 {pct(values, 99):8.3f}  max {np.max(values):8.3f} {unit}"
+            f"  (n={len(values)})")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=30.0, help="paced run length per rate")
+    ap.add_argument("--rates", type=float, nargs="+", default=[200.0, 500.0])
+    ap.add_argument("--repeats", type=int, default=3, help="unpaced repetitions")
+    ap.add_argument("--sim-seconds", type=float, default=20.0, help="simulated seconds per unpaced repetition")
+    args = ap.parse_args()
+    bitrate = HW.odrive.bitrate
+    print(f"CAN: {len(HW.odrive.axes)} axes, {HW.odrive.command_rate_hz:g} Hz setpoints, encoder every "
+          f"{HW.odrive.encoder_rate_ms} ms, heartbeat every {HW.odrive.heartbeat_rate_ms} ms; configured "
+          f"{bitrate / 1000:g} kbit/s, predicted load {HW.odrive.bus_load():.1%} (worst-case stuffing), "
+          f"{HW.odrive.bus_load() * bitrate / 250_000:.1%} at 250 kbit/s")
+    for rate in args.rates:
+        floor = bare(rate, min(10.0, args.seconds))
+        r = paced(rate, args.seconds)
+        print(f"\npaced {rate:g} Hz, {args.seconds:g} s: {r['ticks']} ticks, {r['overruns']} overruns, "
+              f"{r['tasks_done']} tasks completed, supervisor {r['running']}")
+        print(fmt("period (ms)", r["periods"], "ms"))
+        print(fmt("|period - nominal| (ms)", r["jitter"], "ms"))
+        print(fmt("baseline: bare loop |jitter| (ms)", floor, "ms"))
+        print(fmt("compute per tick (us)", r["compute_us"], "us"))
+        ratio = pct(r["jitter"], 99) / max(pct(floor, 99), 1e-6)
+        print(f"  jitter p99 ratio to the bare loop: {ratio:.2f}x; compute p50 is "
+              f"{pct(r['compute_us'], 50) / (1e6 / rate):.1%} of the period")
+        print(f"  CAN {r['frames_per_s']:.0f} frames/s, {r['bits_per_s'] / 1000:.1f} kbit/s: "
+              f"{r['bits_per_s'] / bitrate:.1%} of {bitrate / 1000:g} kbit/s, "
+              f"{r['bits_per_s'] / 250_000:.1%} of 250 kbit/s")
+    speeds = [unpaced(args.sim_seconds, seed) for seed in range(args.repeats)]
+    ideals = [ideal(args.sim_seconds, seed) for seed in range(args.repeats)]
+    wall = [s for s, _ in speeds]
+    cpu = [c for _, c in speeds]
+    iw = [s for s, _ in ideals]
+    print(f"\nunpaced, {args.repeats} x {args.sim_seconds:g} simulated s at 200 Hz:")
+    print(f"  gateway on the simulated robot: median {statistics.median(wall):.2f}x real time "
+          f"(min {min(wall):.2f}, max {max(wall):.2f}); per CPU second {statistics.median(cpu):.2f}x")
+    print(f"  baseline, ideal-driver co-simulation: median {statistics.median(iw):.2f}x real time "
+          f"(min {min(iw):.2f}, max {max(iw):.2f})")
+    print(f"  the real drivers and wire protocols cost {statistics.median(iw) / statistics.median(wall):.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
