@@ -23,6 +23,7 @@ from typing import Any
 
 from gateway.command_port import CommandPort, PortConfig, PortError, server_keys_from_files
 from gateway.config import ConfigError
+from gateway.drivers.base import DriverError
 from gateway.drivers.config import DEFAULT_PATH, HardwareConfigError, load_hardware_config
 from gateway.loop import GatewayLoop, LoopConfig, RealClock, SimClock, TickResult
 from gateway.loop import run as run_loop
@@ -106,24 +107,36 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.unpaced and not args.sim:
         return _fail("--unpaced needs --sim (real hardware runs in real time)")
-    if not args.sim:
-        return _fail("only the simulated robot is wired here: pass --sim (docs/hardware.md covers the real drivers)")
     try:
         hw = load_hardware_config(args.config)
         limits = _limits(args.limits)
         cfg = LoopConfig(rate_hz=args.rate, swerve=hw.swerve, limits=limits)
     except (HardwareConfigError, ConfigError) as exc:
         return _fail(str(exc))
-    if not hw.simulated:
+    if args.sim and not hw.simulated:
         return _fail(f"{args.config}: --sim needs every back end to be a simulated one (*_sim); this file names real hardware")
+    if not args.sim and hw.simulated:
+        return _fail(f"{args.config}: every back end is simulated: pass --sim (or give the robot's configuration)")
     if args.unpaced:
         return _run_unpaced(args, hw, cfg)
     return _run_paced(args, hw, cfg)
 
 
-def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
-    from gateway.sim.backend import GoalSubscriber, build_sim
+def real_devices(hw: Any, clock: Any) -> Any:
+    """The configured back ends from the drivers' registry (the robot, no simulated world)."""
+    from gateway.drivers import backend_class
+    from gateway.loop import Devices
 
+    return Devices(
+        motors=backend_class("motors", hw.odrive.backend)(hw.odrive, clock=clock),
+        pressure=backend_class("pressure", hw.pneumatic.backend)(hw.pneumatic, clock=clock),
+        force={s.name: backend_class("force_torque", hw.netft.backend)(hw.netft, s.name, clock=clock)
+               for s in hw.netft.sensors},
+        poses=backend_class("poses", hw.poses.backend)(hw.poses, clock=clock),
+    )
+
+
+def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
     try:
         keys = server_keys_from_files(args.curve_secret, args.curve_allow)
         port_cfg = PortConfig(host=args.bind, command_port=args.command_port, state_port=args.state_port,
@@ -135,10 +148,26 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
         port = CommandPort(port_cfg, clock_ns=clock.now_ns)
     except PortError as exc:
         return _fail(str(exc))
-    goal = GoalSubscriber(args.goal_from)
-    devices, wiring, world = build_sim(hw, cfg, clock, goal_source=goal, seed=args.seed, capture_can=args.trace is not None)
+    world = goal = None
+    try:
+        if args.sim:
+            from gateway.sim.backend import GoalSubscriber, build_sim
+
+            goal = GoalSubscriber(args.goal_from)
+            devices, wiring, world = build_sim(hw, cfg, clock, goal_source=goal, seed=args.seed,
+                                               capture_can=args.trace is not None)
+        else:
+            from gateway.loop import Wiring
+
+            for key in hw.unmeasured:
+                log.warning("%s: %s is a placeholder that must be measured on the robot (docs/hardware.md)",
+                            args.config, key)
+            devices, wiring = real_devices(hw, clock), Wiring.from_hardware(hw)
+    except (DriverError, ConfigError) as exc:
+        port.close()
+        return _fail(str(exc))
     loop = GatewayLoop(devices, wiring, cfg, port=port)
-    trace = TraceWriter(args.trace, world.capture) if args.trace else None
+    trace = TraceWriter(args.trace, world.capture if world is not None else None) if args.trace else None
     if trace is not None:
         loop.listeners.append(trace)
     stop = {"now": False}
@@ -152,7 +181,7 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
     try:
         faults = loop.connect()
         print(f"gateway: command tcp://{args.bind}:{port.command_port} state tcp://{args.bind}:{port.state_port} "
-              f"rate {cfg.rate_hz:g} Hz sim{' CURVE' if port.curve else ''}"
+              f"rate {cfg.rate_hz:g} Hz {'sim' if args.sim else 'robot'}{' CURVE' if port.curve else ''}"
               f"{' (connect faults: ' + '; '.join(faults) + ')' if faults else ''}", flush=True)
         stats = run_loop(loop, clock, world=world, duration_s=args.duration, should_stop=lambda: stop["now"])
         log.info("stopped after %d ticks (%d overruns)", stats.ticks, stats.overruns)
@@ -160,8 +189,10 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
         loop.close()
         if trace is not None:
             trace.close()
-        world.close()
-        goal.close()
+        if world is not None:
+            world.close()
+        if goal is not None:
+            goal.close()
         port.close()
     return 0
 

@@ -377,3 +377,54 @@ def test_state_stream_carries_the_supervisor_state_and_reasons(rig):
     finally:
         sub.close(0)
 
+
+
+def test_a_can_bus_error_frame_stops_the_base(rig):
+    import can
+
+    rig.start_moving()
+    spy = can.Bus(interface="virtual", channel=rig.devices.motors.channel, receive_own_messages=False)
+    try:
+        spy.send(can.Message(arbitration_id=0x0, is_error_frame=True, is_extended_id=False, dlc=8,
+                             data=bytes(8)))
+        r = _stopped_by(rig, FaultCode.CAN_BUS)
+        assert "error frame" in " ".join(r.decision.stop_reasons)
+    finally:
+        spy.shutdown()
+
+
+def test_only_an_allow_listed_curve_key_may_command(tmp_path):
+    from protocols.keys import create_keypair
+    from protocols.transport import REQUEST_OPTIONS, CurveClientKeys, CurveServerKeys, make_socket
+
+    keys, allowed = tmp_path / "keys", tmp_path / "allowed"
+    gateway = create_keypair(keys, "gateway")
+    server = create_keypair(keys, "experiment-server")
+    stranger = create_keypair(keys, "stranger")
+    allowed.mkdir()
+    (allowed / "experiment-server.key").write_bytes(server.public_file.read_bytes())
+    clock = SimClock()
+    port = CommandPort(PortConfig(command_port=0, state_port=0, curve="on",
+                                  server_keys=CurveServerKeys.load(gateway.secret_file, allowed)), clock_ns=clock)
+    ctx = zmq.Context()
+    try:
+        assert port.curve
+        answers = {}
+        for who, pair in (("server", server), ("stranger", stranger)):
+            sock = make_socket(ctx, zmq.DEALER, REQUEST_OPTIONS,
+                               client_keys=CurveClientKeys.load(pair.secret_file, gateway.public_file))
+            sock.connect(f"tcp://127.0.0.1:{port.command_port}")
+            sock.send(Encoder().encode("hello", {"client_id": who, "role": "experiment_server", "min_version": 1,
+                                                 "max_version": 1, "software": "pytest"}))
+            end = time.monotonic() + 3.0
+            while time.monotonic() < end and not sock.poll(0):
+                port.service(0.05)
+            answers[who] = (Inbox(who).accept(sock.recv()) if sock.poll(0) else None, port.owner)
+            sock.close(0)
+        assert answers["server"][0] is not None and answers["server"][0].payload["accepted"]
+        assert answers["server"][1] == "server"
+        assert answers["stranger"][0] is None  # refused in the CURVE handshake: nothing reaches the gateway
+        assert port.rejected == {} and port.ignored == 0
+    finally:
+        port.close()
+        ctx.term()
