@@ -15,6 +15,7 @@ import sys
 
 # name -> (module, one-line help). Keep sorted by the order a lab meets them.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("experiment_server.demo", "run a whole simulated study session (server, simulated gateway, headset simulator)"),
     "tasksets": ("task_sets.cli", "enumerate, count, rank, sample and plan the valid task sets"),
     "keys": ("protocols.keys_cli", "write a CURVE key pair for the server or a headset"),
     "headset-sim": ("unity_bridge.headset_sim", "a simulated headset that connects exactly as the Unity app does"),
