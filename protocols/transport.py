@@ -93,8 +93,12 @@ class TransportOptions:
                 raise ValueError(f"TransportOptions.{name} must be > 0, got {getattr(self, name)}")
 
 
-STREAM_OPTIONS = TransportOptions(sndhwm=16, rcvhwm=64)
-"""Streams carry latest-value data: a slow subscriber loses old frames, never blocks the server."""
+STREAM_OPTIONS = TransportOptions(sndhwm=16, rcvhwm=1000)
+"""Streams carry latest-value data: a slow subscriber loses old frames, never blocks the server
+(the publisher's small SNDHWM drops them). The subscriber's RCVHWM is deliberately large: when a
+receive pipe fills, libzmq stops reading that connection, misses the peer's PINGs, times it out,
+and on the reconnect libzmq 4.3.5 can abort the process (assertion `_input_stopped`,
+zeromq/libzmq#3937). Clients drain the SUB every frame anyway, keeping the newest per topic."""
 
 REQUEST_OPTIONS = TransportOptions()
 

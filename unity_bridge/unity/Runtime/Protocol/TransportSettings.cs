@@ -15,7 +15,8 @@ namespace Comanip.Headset.Protocol
         public const int HeartbeatTtlMs = 1000;
         /// <summary>MaxMsgSize sits above the codec's limit so an oversized frame is rejected and counted, not a silent disconnect.</summary>
         public const int TransportMaxBytes = 4 * ProtocolConstants.MaxMessageBytes;
-        public const int StreamReceiveHwm = 64;
+        /// <summary>Large on purpose: a full receive pipe stops reading, misses PINGs and can crash libzmq on reconnect (libzmq#3937).</summary>
+        public const int StreamReceiveHwm = 1000;
         public const int RequestHwm = 1000;
         public const int LingerMs = 0;
         public const int ReconnectIvlMs = 100;
