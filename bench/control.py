@@ -2,7 +2,7 @@
 
 Run: .venv/bin/python bench/control.py [--seconds 30] [--rates 200 500] [--repeats 3]
 
-Paced runs (real clock, the command port bound on 127.0.0.1 with a client heartbeating at 20 Hz,
+Paced runs (real clock, the command port bound on 127.0.0.1 and a server process heartbeating at 20 Hz,
 the scripted operator arming and running tasks so the base moves): per tick, the start-to-start
 period, lateness against the schedule, and the loop's compute time (read -> write, excluding the
 simulated world); CAN frames per second on the virtual bus, in both directions, and the bus load
@@ -18,14 +18,13 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import threading
+import subprocess
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
-import zmq  # noqa: E402
 
 from gateway.command_port import CommandPort, PortConfig  # noqa: E402
 from gateway.config import Condition, DeadbandShape, ReferencePoint  # noqa: E402
@@ -34,7 +33,6 @@ from gateway.loop import GatewayLoop, LoopConfig, RealClock, SimClock, run  # no
 from gateway.sim.backend import build_sim  # noqa: E402
 from gateway.sim.episode import CoSimulation  # noqa: E402
 from gateway.sim.operator import OperatorPlan, SimOperator, parse_tasks  # noqa: E402
-from protocols.codec import Encoder  # noqa: E402
 from gateway.kinematics.frames import Pose  # noqa: E402
 
 HW = load_hardware_config()
@@ -47,20 +45,26 @@ def pct(values, q):
     return float(np.percentile(np.asarray(values, dtype=float), q))
 
 
-def heartbeater(port: int, stop: threading.Event) -> None:
-    ctx = zmq.Context.instance()
-    s = ctx.socket(zmq.DEALER)
-    s.setsockopt(zmq.LINGER, 0)
-    s.connect(f"tcp://127.0.0.1:{port}")
-    enc = Encoder()
-    s.send(enc.encode("hello", {"client_id": "bench", "role": "experiment_server", "min_version": 1,
-                                "max_version": 1, "software": "bench/control.py"}))
-    while not stop.is_set():
-        s.send(enc.encode("heartbeat", {"client_id": "bench", "status": "ok"}))
-        while s.poll(0):
-            s.recv()
-        stop.wait(0.05)
-    s.close(0)
+HEARTBEATER = """
+import sys, time, zmq
+from protocols.codec import Encoder
+s = zmq.Context().socket(zmq.DEALER)
+s.setsockopt(zmq.LINGER, 0)
+s.connect(f"tcp://127.0.0.1:{sys.argv[1]}")
+enc = Encoder()
+s.send(enc.encode("hello", {"client_id": "bench", "role": "experiment_server", "min_version": 1,
+                            "max_version": 1, "software": "bench/control.py"}))
+while True:
+    s.send(enc.encode("heartbeat", {"client_id": "bench", "status": "ok"}))
+    while s.poll(0):
+        s.recv()
+    time.sleep(0.05)
+"""
+
+
+def heartbeater(port: int) -> subprocess.Popen:
+    """The commanding server's deadman heartbeats, from its own process as in a session."""
+    return subprocess.Popen([sys.executable, "-c", HEARTBEATER, str(port)], cwd=Path(__file__).resolve().parents[1])
 
 
 def paced(rate: float, seconds: float) -> dict:
@@ -85,15 +89,13 @@ def paced(rate: float, seconds: float) -> dict:
 
     loop.listeners.append(listener)
     world.on_step.append(count_frames)
-    stop = threading.Event()
-    hb = threading.Thread(target=heartbeater, args=(port.command_port, stop), daemon=True)
-    hb.start()
+    hb = heartbeater(port.command_port)
     try:
         loop.connect()
         stats = run(loop, clock, world=world, duration_s=seconds)
     finally:
-        stop.set()
-        hb.join()
+        hb.kill()
+        hb.wait()
         loop.close()
         world.close()
         port.close()

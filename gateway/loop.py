@@ -34,7 +34,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from gateway.command_port import CommandPort, CommandRequest
+from gateway.command_port import CommandPort
 from gateway.config import (
     STIFFNESS_PRESETS,
     ArmGeometry,
@@ -549,7 +549,9 @@ class GatewayLoop:
             try:
                 if self.devices.pressure.lifecycle is Lifecycle.CONNECTED:
                     status = self.devices.pressure.enable()  # bumpless: starts from the boards' setpoints
-                    self._pending_faults += ["pressure enable failed: " + self._fault_text(f) for f in status.faults]
+                    if not status.ok:  # a fault (-> ESTOP); tried again on the next arm/MRAC command
+                        self._pneumatics_live = False
+                        self._pending_faults += ["pressure enable failed: " + self._fault_text(f) for f in status.faults]
                 out = self.devices.pressure.write({j: [p * 1000.0 for p in row] for j, row in zip(self.wiring.joints, pressures)})
                 self._pending_faults += [self._fault_text(f) for f in out.faults]
             except Exception as exc:

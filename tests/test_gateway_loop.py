@@ -8,7 +8,6 @@ deterministic for a seed.
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from gateway.config import LeaderParams
 from gateway.drivers.config import load_hardware_config

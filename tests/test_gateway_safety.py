@@ -428,3 +428,16 @@ def test_only_an_allow_listed_curve_key_may_command(tmp_path):
     finally:
         port.close()
         ctx.term()
+
+
+def test_bad_or_missing_conditions_are_refused_with_the_field_named(rig):
+    rig.tick(20)
+    ack = rig.command("zero")
+    assert not ack["ok"] and "no condition set" in ack["reason"]
+    ack = rig.command("arm")
+    assert not ack["ok"] and "no condition set" in ack["reason"]
+    ack = rig.command("set_condition", {**CONDITION, "stiffness_preset": "granite"})
+    assert not ack["ok"] and "condition.stiffness" in ack["reason"] and "granite" in ack["reason"]
+    ack = rig.command("set_condition", None)
+    assert not ack["ok"] and "needs a condition" in ack["reason"]
+    assert rig.loop.condition_name is None
