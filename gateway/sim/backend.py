@@ -316,6 +316,7 @@ class SimWorld:
     occluded: set[str] = field(default_factory=set)  # test hook: trackers the lighthouses cannot see
     extra_force: tuple[float, float] = (0.0, 0.0)  # test hook: an extra push at the handles, world, N
     _last_ns: int | None = None
+    _module_nodes: list[tuple[Any, int, int]] = field(default_factory=list)
     _action: LeaderAction | None = None
     goal: Pose | None = None
 
@@ -358,14 +359,12 @@ class SimWorld:
     def _base_twist(self) -> Twist2D:
         """What the simulated wheels and castors actually do, as a base twist (least squares)."""
         geom = self.loop_config.swerve
-        axes = {a.node_id: a for a in self.odrive.snapshot().values()}
-        by_name = {a.name: a.node_id for a in self.config.odrive.axes}
-        angles, speeds = [], []
-        for m in geom.modules:
-            wheel = next(a for a in self.config.odrive.axes if a.module == m.name and a.role == "wheel")
-            steer = next(a for a in self.config.odrive.axes if a.module == m.name and a.role == "steer")
-            angles.append(steer_angle_from_turns(axes[by_name[steer.name]].pos, m, geom))
-            speeds.append(wheel_speed_from_turns(axes[by_name[wheel.name]].vel, m, geom))
+        if not self._module_nodes:
+            node = {(a.module, a.role): a.node_id for a in self.config.odrive.axes}
+            self._module_nodes = [(m, node[(m.name, "wheel")], node[(m.name, "steer")]) for m in geom.modules]
+        axes = self.odrive.snapshot()
+        angles = [steer_angle_from_turns(axes[steer].pos, m, geom) for m, _, steer in self._module_nodes]
+        speeds = [wheel_speed_from_turns(axes[wheel].vel, m, geom) for m, wheel, _ in self._module_nodes]
         return forward_kinematics(angles, speeds, geom)
 
     # -- sensor feeds (the plant seen through each device) --------------------------------
