@@ -224,8 +224,6 @@ class Health:
     force_stamp_ns: int | None = None
     chamber_pressures_kpa: tuple[tuple[float, ...], ...] = ()
     pressure_stamp_ns: int | None = None
-    force_required: bool = True
-    pressure_required: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -314,20 +312,18 @@ def detect_faults(health: Health, limits: SupervisorLimits, now_ns: int, state: 
     faults += [Fault(FaultCode.DRIVER, e) for e in health.driver_faults]
     if health.base_speed_mps is not None and health.base_speed_mps > limits.speed_trip_mps:
         faults.append(Fault(FaultCode.LIMIT_SPEED, f"base at {health.base_speed_mps:.3f} m/s (> {limits.speed_trip_mps:.3f})"))
-    if health.force_required:
-        age = _age_s(now_ns, health.force_stamp_ns)
-        if age > limits.force_timeout_s or health.human_force_n is None:
-            faults.append(Fault(FaultCode.STALE_FORCE, "no F/T sample yet" if health.force_stamp_ns is None else
-                                f"F/T sample {age:.3f} s old (> {limits.force_timeout_s:.3f} s)"))
+    age = _age_s(now_ns, health.force_stamp_ns)
+    if age > limits.force_timeout_s or health.human_force_n is None:
+        faults.append(Fault(FaultCode.STALE_FORCE, "no F/T sample yet" if health.force_stamp_ns is None else
+                            f"F/T sample {age:.3f} s old (> {limits.force_timeout_s:.3f} s)"))
     if health.human_force_n is not None:
         f_xy = math.hypot(health.human_force_n[0], health.human_force_n[1])
         if f_xy > limits.f_human_max_n:
             faults.append(Fault(FaultCode.LIMIT_FORCE, f"horizontal force at the handles {f_xy:.1f} N (> {limits.f_human_max_n:.1f} N)"))
-    if health.pressure_required:
-        age = _age_s(now_ns, health.pressure_stamp_ns)
-        if age > limits.pressure_timeout_s:
-            faults.append(Fault(FaultCode.STALE_PRESSURE, "no pressure reading yet" if health.pressure_stamp_ns is None else
-                                f"pressure reading {age:.3f} s old (> {limits.pressure_timeout_s:.3f} s)"))
+    age = _age_s(now_ns, health.pressure_stamp_ns)
+    if age > limits.pressure_timeout_s:
+        faults.append(Fault(FaultCode.STALE_PRESSURE, "no pressure reading yet" if health.pressure_stamp_ns is None else
+                            f"pressure reading {age:.3f} s old (> {limits.pressure_timeout_s:.3f} s)"))
     for j, chambers in enumerate(health.chamber_pressures_kpa):
         for c, p in enumerate(chambers):
             if not math.isfinite(p) or p > limits.pressure_trip_kpa:

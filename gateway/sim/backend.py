@@ -23,7 +23,9 @@ every device and the plant to the loop's clock before each tick, so the same cod
 paced (real clock) and unpaced (a simulated clock, faster than real time, deterministic
 for a seed). The drivers' own blocking waits (connect, enable) are turned into
 ``SimWorld.idle`` — time passes for the simulated world too — by the small ``Lockstep*``
-subclasses below, which otherwise run the drivers' and simulators' code unchanged.
+subclasses below, which otherwise run the drivers' and simulators' code unchanged. A
+driver's read also brings its own device up to the clock first: real devices keep talking
+while a paced loop runs late, and so must these.
 """
 
 from __future__ import annotations
@@ -139,6 +141,8 @@ class LockstepOdriveAxes(OdriveAxes):
     def _drain(self, block_s: float = 0.0) -> None:
         if block_s > 0:
             self._idle(block_s)
+        else:  # real nodes keep talking while the loop is late: catch them up to now
+            self.simulator.step_to(self._clock())
         super()._drain(0.0)
 
 
@@ -209,6 +213,8 @@ class LockstepNetFtSensor(NetFtSensor):
     def _drain(self, wait_s: float = 0.0) -> None:
         if wait_s:
             self._idle(wait_s)
+        else:  # a real device keeps sending while the loop is late: catch it up to now
+            self.simulator.step_to(self._clock())
         super()._drain(0.0)
 
 
@@ -504,4 +510,6 @@ class LockstepPressureLink(MavlinkPressureLink):
     def _drain(self, wait_s: float = 0.0) -> None:
         if wait_s:
             self._idle(wait_s)
+        else:  # a real device keeps sending while the loop is late: catch it up to now
+            self.simulator.step_to(self._clock())
         super()._drain(0.0)
