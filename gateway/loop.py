@@ -88,6 +88,7 @@ __all__ = ["Devices", "GatewayLoop", "LoopConfig", "MracMode", "TickResult", "Wi
 log = logging.getLogger("comanip.gateway.loop")
 
 CLOSED_LOOP_CONTROL = 8  # ODrive AxisState
+WATCHDOG_TIMER_EXPIRED = 0x800  # ODrive AxisError
 _COVERED_AXIS_FAULTS = frozenset({"heartbeat_lost", "axis_error", "watchdog", "not_closed_loop"})
 _CAN_FAULTS = frozenset({"bus_error", "bus_error_frame", "tx_failed", "bus_open_failed"})
 _STALE_FAULTS = frozenset({"stale", "not_seen", "tracker_lost", "link_lost"})
@@ -392,7 +393,8 @@ class GatewayLoop:
             errors = {f.source.split(" ")[0]: f.detail for f in axes.faults if f.code in ("axis_error", "watchdog")}
             for name, fb in axes.axes.items():
                 axes_health.append(AxisHealth(name, fb.axis_error, errors.get(name, ""),
-                                              fb.state == CLOSED_LOOP_CONTROL, fb.heartbeat_t_ns or None))
+                                              fb.state == CLOSED_LOOP_CONTROL, fb.heartbeat_t_ns or None,
+                                              watchdog_only=fb.axis_error == WATCHDOG_TIMER_EXPIRED))
             for f in axes.faults:
                 if f.code in _CAN_FAULTS:
                     can_errors.append(f"{f.source}: {f.detail}")

@@ -205,6 +205,7 @@ class AxisHealth:
     error_text: str  # decoded flag names, "" when none
     closed_loop: bool  # heartbeat state == CLOSED_LOOP_CONTROL
     heartbeat_ns: int | None  # receipt time of the newest heartbeat, None = never
+    watchdog_only: bool = False  # the only error is WATCHDOG_TIMER_EXPIRED (the driver clears it on enable)
 
 
 @dataclass(frozen=True, slots=True)
@@ -298,7 +299,9 @@ def detect_faults(health: Health, limits: SupervisorLimits, now_ns: int, state: 
                 f"tracker {name} {age:.3f} s old (> {limits.pose_timeout_s:.3f} s)"
             faults.append(Fault(FaultCode.STALE_POSE, detail))
     for axis in health.axes:
-        if axis.axis_error:
+        # An idle axis whose watchdog expired (the gateway was late, or just started) is no hazard
+        # while disarmed, and the driver clears exactly that on enable: it must not block arming.
+        if axis.axis_error and not (axis.watchdog_only and state is State.DISARMED):
             text = f" ({axis.error_text})" if axis.error_text else ""
             faults.append(Fault(FaultCode.ODRIVE_ERROR, f"axis {axis.name} error 0x{axis.axis_error:x}{text}"))
         age = _age_s(now_ns, axis.heartbeat_ns)

@@ -331,3 +331,14 @@ def test_limits_from_a_mapping_name_bad_fields():
         SupervisorLimits.from_mapping({"vmax": 0.4}, where="robot.yaml:supervisor")
     with pytest.raises(ValueError, match="robot.yaml:supervisor.v_max_mps"):
         SupervisorLimits.from_mapping({"v_max_mps": -1}, where="robot.yaml:supervisor")
+
+
+def test_an_expired_watchdog_on_an_idle_axis_does_not_block_arming_but_stops_a_running_base():
+    expired = (AxisHealth("fl_wheel", 0x800, "WATCHDOG_TIMER_EXPIRED", False, T0, watchdog_only=True),)
+    sup = Supervisor()
+    assert sup.request(Event.ARM, T0, healthy(T0, axes=expired), READY).ok  # the driver clears it on enable
+    other = (AxisHealth("fl_wheel", 0x840, "MOTOR_FAILED|WATCHDOG_TIMER_EXPIRED", False, T0),)
+    assert not Supervisor().request(Event.ARM, T0, healthy(T0, axes=other), READY).ok
+    run, t = running()
+    d = run.step(move(0.1), healthy(t + MS, axes=expired), t + MS)
+    assert d.state is State.ESTOP and d.faults[0].code is FaultCode.ODRIVE_ERROR
