@@ -223,6 +223,9 @@ def _serve(args: argparse.Namespace) -> int:
     from unity_bridge.config import ConfigError, HeadsetLinkConfig
     from unity_bridge.server import HeadsetLink
 
+    import logging
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     rules = load_script(args.script) if args.script else None  # a bad script changes nothing
     try:
         link_config = HeadsetLinkConfig(host=args.host, stream_port=args.headset_stream_port,

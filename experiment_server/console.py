@@ -13,6 +13,9 @@ ask one value per line and check each against its scale before anything is sent.
 Scripted (`ScriptedOperator`, `load_script`): a YAML/JSON list of rules, used by tests and the
 demo. A rule fires its action when its condition holds, `after_s` seconds after that situation
 began, at most once per situation (if the action is refused it may fire again `retry_s` later).
+A `gateway` rule fires again every `retry_s` while its condition holds, because whether the
+gateway did it is known only from its state later (e.g. `clear_estop` refused while the base
+still rolls).
 Because rules look at the session and not at a position in a list, the same script drives a
 session that was killed and resumed::
 
@@ -172,7 +175,10 @@ class ScriptedOperator:
                 rule._situation, rule._since = sit, now
             if rule._done_for == sit or now - rule._since < rule.after_s or now < rule._next_try:
                 continue
-            rule._done_for = sit
+            # A gateway command's outcome comes later, from the gateway: instead of once per situation,
+            # such a rule fires again every retry_s for as long as its condition holds.
+            rule._done_for = None if rule.do == "gateway" else sit
+            rule._next_try = now + rule.retry_s if rule.do == "gateway" else 0.0
             rule.fired += 1
             self._last = rule
             return [(rule.do, dict(rule.args))]  # one action per turn: the next rule sees its effect

@@ -37,6 +37,7 @@ from experiment_server.session import (OPERATOR_ACTIONS, EventRecord, GatewayCom
 from experiment_server.sessions import OpenSession, utc_now
 from protocols.codec import Encoder, Message
 from protocols.poses import planar
+from protocols.schema import envelope_validator, message_types, payload_validator
 from unity_bridge.server import (ClockEstimated, HeadsetConnected, HeadsetDropped, HeadsetLink, HeadsetRejoined,
                                  HeadsetRequest)
 
@@ -45,6 +46,7 @@ __all__ = ["NullRecorder", "Recorder", "Runner", "RunnerView", "UnknownAction", 
 log = logging.getLogger("comanip.runner")
 
 UI_TIMER_INTERVAL_NS = 100_000_000   # the headset's task timer and pause countdown, 10 Hz
+SLOW_TURN_NS = 100_000_000           # a loop turn this long delays the gateway's deadman heartbeat: say so
 TYPED_ACTIONS = ("tlx", "survey")     # answers typed at the console
 
 
@@ -148,6 +150,12 @@ class Runner:
         self._next_ui_ns = 0
         self.headset.set_session_id(session.session_id)
         self.finished = False
+        self.slow_turns = 0
+        # Compile every validator now: compiling one on its first use mid-session takes long enough
+        # (tens of ms each on a busy PC) to starve the heartbeat the gateway's deadman watches.
+        envelope_validator()
+        for name in message_types():
+            payload_validator(name)
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -178,8 +186,17 @@ class Runner:
 
     def step(self, timeout_ms: int = 5) -> None:
         """One turn: links, health, completion, timers, headset UI. Waits at most `timeout_ms`."""
-        wait_ms = max(0, min(timeout_ms, (self.gateway.next_due_ns() - self._clock_ns()) // 1_000_000))
-        for ev in self.headset.poll(int(wait_ms)):
+        start = self._clock_ns()
+        wait_ms = max(0, min(timeout_ms, (self.gateway.next_due_ns() - start) // 1_000_000))
+        self._turn(int(wait_ms))
+        took = self._clock_ns() - start - wait_ms * 1_000_000
+        if took > SLOW_TURN_NS:
+            self.slow_turns += 1
+            log.warning("the server loop took %.0f ms in one turn: the gateway's deadman may stop the robot "
+                        "(slow disk or a busy PC?)", took / 1e6)
+
+    def _turn(self, wait_ms: int) -> None:
+        for ev in self.headset.poll(wait_ms):
             self._on_headset(ev)
         for gev in self.gateway.poll(0):
             self._on_gateway(gev)

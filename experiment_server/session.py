@@ -250,16 +250,20 @@ class Row:
 TABLE: tuple[Row, ...] = (
     Row("consent", "consent", "pre_survey", actions=("record_consent",)),
     Row("pre_survey", "survey_answered", "familiarization_setup", actions=("record_survey",)),
-    Row("familiarization_setup", "gateway_ack", "familiarization", guard="condition_applied"),
-    Row("familiarization_setup", "gateway_ack", "=", guard="condition_refused", actions=("retry_later",)),
-    Row("familiarization_setup", "timer", "=", guard="retry_due", actions=("send_condition",)),
+    Row("familiarization_setup", "gateway_ack", "familiarization", guard="change_done"),
+    Row("familiarization_setup", "gateway_ack", "=", guard="change_step_done", actions=("next_change_step",)),
+    Row("familiarization_setup", "gateway_ack", "=", guard="change_refused", actions=("retry_later",)),
     Row("familiarization_setup", "gateway_ack", "=", actions=("record_ack",)),
+    Row("familiarization_setup", "timer", "=", guard="retry_due", actions=("send_change_step",)),
+    Row("familiarization_setup", "timer", "=", guard="settled", actions=("next_change_step",)),
     Row("familiarization", "end_familiarization", "applying_condition", actions=("first_set",)),
     Row("familiarization", "timer", "applying_condition", guard="familiarization_over", actions=("first_set",)),
-    Row("applying_condition", "gateway_ack", "support_removal", guard="condition_applied"),
-    Row("applying_condition", "gateway_ack", "=", guard="condition_refused", actions=("retry_later",)),
-    Row("applying_condition", "timer", "=", guard="retry_due", actions=("send_condition",)),
+    Row("applying_condition", "gateway_ack", "support_removal", guard="change_done"),
+    Row("applying_condition", "gateway_ack", "=", guard="change_step_done", actions=("next_change_step",)),
+    Row("applying_condition", "gateway_ack", "=", guard="change_refused", actions=("retry_later",)),
     Row("applying_condition", "gateway_ack", "=", actions=("record_ack",)),
+    Row("applying_condition", "timer", "=", guard="retry_due", actions=("send_change_step",)),
+    Row("applying_condition", "timer", "=", guard="settled", actions=("next_change_step",)),
     Row("support_removal", "confirm_support_removed", "task_pause", guard="participant_ready", actions=("first_task",)),
     Row("task_pause", "timer", "task_go", guard="pause_over"),
     Row("task_go", "task_completed", "task_pause", guard="more_tasks", actions=("complete_trial", "next_task")),
@@ -278,8 +282,8 @@ TABLE: tuple[Row, ...] = (
     Row("tlx", "tlx_answered", "applying_condition", guard="more_sets", actions=("record_tlx", "next_set")),
     Row("tlx", "tlx_answered", "post_survey", guard="last_set", actions=("record_tlx",)),
     Row("post_survey", "survey_answered", "ended", actions=("record_survey", "end_completed")),
-    Row("familiarization_setup", "restarted", "=", actions=("send_condition", "pause")),
-    Row("applying_condition", "restarted", "=", actions=("send_condition", "pause")),
+    Row("familiarization_setup", "restarted", "=", actions=("send_change_step", "pause")),
+    Row("applying_condition", "restarted", "=", actions=("send_change_step", "pause")),
     Row("*", "restarted", "=", actions=("announce", "pause")),
     Row("*", "pause", "=", actions=("pause",)),
     Row("*", "resume", "=", actions=("resume",)),
@@ -302,7 +306,8 @@ TABLE: tuple[Row, ...] = (
 )
 
 _GUARD_LABELS = {
-    "condition_applied": "ack ok", "condition_refused": "refused", "retry_due": "retry",
+    "change_done": "last step acked", "change_step_done": "step acked", "change_refused": "refused",
+    "retry_due": "retry", "settled": "wait over",
     "familiarization_over": "limit reached", "participant_ready": "headset + robot ready",
     "pause_over": "countdown over", "more_tasks": "more tasks", "last_task": "last task",
     "more_sets": "more sets", "last_set": "last set",
@@ -362,7 +367,8 @@ def _new_context() -> dict[str, Any]:
         "trial": None,            # the running attempt
         "timer": None,            # {"name", "deadline_ns" (None while paused), "remaining_ns"}
         "retry_deadline_ns": None,
-        "pending": None,          # purpose of the condition command awaited
+        "change_step": 0,         # the step of the study's condition_change being done
+        "pending": None,          # purpose of the gateway command awaited
         "refusal": "",            # the gateway's last refusal of it (shown to the operator)
         "tlx_weights": None,      # weights from the first set's pairwise comparisons (first_set)
         "consent_given": False,
@@ -545,16 +551,16 @@ class Engine:
         ctx["state"] = target
         out.records.append(EventRecord("state_changed", target, {"from": source, "to": target}))
         if target == "familiarization_setup":
-            ctx["pending"] = "condition:familiarization"
-            self._a_send_condition(ctx, None, now_ns, out)
+            ctx["change_step"] = 0
+            self._a_send_change_step(ctx, None, now_ns, out)
         elif target == "familiarization":
             self._start_timer(ctx, "familiarization", self.study.familiarization_s, now_ns)
         elif target == "applying_condition":
             s = self.plan.sets[ctx["set_index"]]
             ctx["task_index"] = None
             out.records.append(SetBegin(s.set_index, s.condition))
-            ctx["pending"] = f"condition:set:{s.set_index}"
-            self._a_send_condition(ctx, None, now_ns, out)
+            ctx["change_step"] = 0
+            self._a_send_change_step(ctx, None, now_ns, out)
         elif target == "task_pause":
             self._start_timer(ctx, "pause", self.study.pause_s, now_ns)
         elif target == "task_go":
@@ -675,14 +681,25 @@ class Engine:
 
     # -- guards: (ok, why not) ------------------------------------------------------------
 
-    def _g_condition_applied(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
-        return (e.args.get("purpose") == ctx["pending"] and bool(e.args.get("ok")), "not the awaited ack")
+    def _last_change_step(self, ctx: dict[str, Any]) -> bool:
+        return ctx["change_step"] + 1 >= len(self.study.condition_change)
 
-    def _g_condition_refused(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+    def _g_change_done(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        ok = e.args.get("purpose") == ctx["pending"] and bool(e.args.get("ok")) and self._last_change_step(ctx)
+        return ok, "not the awaited ack"
+
+    def _g_change_step_done(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        ok = e.args.get("purpose") == ctx["pending"] and bool(e.args.get("ok")) and not self._last_change_step(ctx)
+        return ok, "not the awaited ack"
+
+    def _g_change_refused(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
         return (e.args.get("purpose") == ctx["pending"] and not e.args.get("ok"), "not the awaited ack")
 
     def _g_retry_due(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
         return (e.args.get("timer") == "retry" and ctx["pending"] is not None, "no retry due")
+
+    def _g_settled(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        return (e.args.get("timer") == "settle", "not the settling wait")
 
     def _g_familiarization_over(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
         return (e.args.get("timer") == "familiarization", "not the familiarization timer")
@@ -786,14 +803,29 @@ class Engine:
         out.records.append(EventRecord("condition_refused", ctx["state"],
                                        {"purpose": ctx["pending"], "reason": str(e.args.get("reason", ""))}))
 
-    def _a_send_condition(self, ctx: dict[str, Any], e: Event | None, now_ns: int, out: _Out) -> None:
-        if ctx["state"] == "familiarization_setup" or ctx["pending"] == "condition:familiarization":
-            name, why = self.study.familiarization_condition, "familiarization"
+    def _a_send_change_step(self, ctx: dict[str, Any], e: Event | None, now_ns: int, out: _Out) -> None:
+        """Do the current step of applying the condition: send its command, or start its wait."""
+        if ctx["state"] == "familiarization_setup":
+            target, name, why = "familiarization", self.study.familiarization_condition, "familiarization"
         else:
-            name, why = self.plan.sets[ctx["set_index"]].condition, f"set {ctx['set_index']}"
+            s = self.plan.sets[ctx["set_index"]]
+            target, name, why = f"set:{s.set_index}", s.condition, f"set {s.set_index}"
+        step = self.study.condition_change[ctx["change_step"]]
+        if step.command is None:
+            ctx["pending"] = None
+            ctx["retry_deadline_ns"] = None
+            self._start_timer(ctx, "settle", self.study.change_wait_s(step), now_ns)
+            return
+        ctx["timer"] = None
+        ctx["pending"] = f"{step.command}:{target}:{ctx['change_step']}"
         ctx["retry_deadline_ns"] = now_ns + int(self.study.retry_s * 1e9)  # also the ack timeout
-        out.actions.append(GatewayCommand("set_condition", self.study.condition(name).to_payload(), why,
-                                          ctx["pending"]))
+        payload = self.study.condition(name).to_payload() if step.command == "set_condition" else None
+        out.actions.append(GatewayCommand(step.command, payload, why, ctx["pending"]))
+
+    def _a_next_change_step(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["change_step"] += 1
+        ctx["refusal"] = ""
+        self._a_send_change_step(ctx, e, now_ns, out)
 
     def _a_first_set(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
         ctx["set_index"] = 0

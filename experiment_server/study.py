@@ -34,6 +34,7 @@ __all__ = [
     "DEADBAND_SHAPES",
     "SCALES",
     "TLX_WEIGHTING",
+    "ChangeStep",
     "CompletionRule",
     "ConditionDef",
     "Questionnaire",
@@ -119,6 +120,20 @@ class Questionnaire:
         return next((i for i in self.items if i.id == item_id), None)
 
 
+CHANGE_COMMANDS: tuple[str, ...] = ("set_condition", "mrac_settle", "mrac_freeze", "zero")
+
+
+@dataclass(frozen=True)
+class ChangeStep:
+    """One step of applying a condition: a gateway command (waiting for its ack) or a wait."""
+
+    command: str | None = None
+    wait_s: float = 0.0
+
+
+DEFAULT_CONDITION_CHANGE = (ChangeStep("set_condition"), ChangeStep("zero"))
+
+
 @dataclass(frozen=True)
 class CompletionRule:
     """A task is complete when the CMO stays within both tolerances of the goal for dwell_s."""
@@ -157,6 +172,7 @@ class Study:
     pre: Questionnaire
     post: Questionnaire
     tlx_weighting: str
+    condition_change: tuple[ChangeStep, ...] = DEFAULT_CONDITION_CHANGE
     source: str = field(default="<study>", compare=False)
     digest: str = field(default="", compare=False)
     text: str = field(default="", compare=False, repr=False)
@@ -196,6 +212,9 @@ class Study:
     @property
     def dwell_s(self) -> float:
         return self.completion.dwell_s * self.time_scale
+
+    def change_wait_s(self, step: ChangeStep) -> float:
+        return step.wait_s * self.time_scale
 
     @property
     def retry_s(self) -> float:
@@ -370,9 +389,28 @@ def _questionnaire(ctx: _Ctx, raw: Any, path: str, qid: str) -> Questionnaire:
 
 
 _TOP = {"study", "consent", "task_sets", "sets_per_participant", "unique_sets_across_participants", "conditions",
-        "condition_order", "analysis", "familiarization", "timing", "completion", "workspace_origin",
-        "questionnaires"}
-_TOP_REQUIRED = _TOP - {"unique_sets_across_participants", "workspace_origin"}
+        "condition_order", "condition_change", "analysis", "familiarization", "timing", "completion",
+        "workspace_origin", "questionnaires"}
+_TOP_REQUIRED = _TOP - {"unique_sets_across_participants", "workspace_origin", "condition_change"}
+
+
+def _condition_change(ctx: _Ctx, raw: Any) -> tuple[ChangeStep, ...]:
+    steps = []
+    for i, entry in enumerate(_list(ctx, raw, "condition_change")):
+        path = f"condition_change[{i}]"
+        if isinstance(entry, Mapping):
+            m = _mapping(ctx, entry, path, {"wait_s"}, {"wait_s"})
+            steps.append(ChangeStep(None, _num(ctx, m["wait_s"], _join(path, "wait_s"), ge=0)))
+        else:
+            steps.append(ChangeStep(_choice(ctx, entry, path, CHANGE_COMMANDS)))
+    commands = [st.command for st in steps if st.command]
+    if commands[:1] != ["set_condition"]:
+        raise ctx.error("condition_change", "must start with set_condition (the other steps need the condition)")
+    if commands.count("set_condition") != 1:
+        raise ctx.error("condition_change", "must send set_condition exactly once")
+    if steps[-1].command is None:
+        raise ctx.error(f"condition_change[{len(steps) - 1}]", "a wait at the end does nothing; end with a command")
+    return tuple(steps)
 
 
 def _build(tree: Any, ctx: _Ctx) -> dict[str, Any]:
@@ -421,6 +459,9 @@ def _build(tree: Any, ctx: _Ctx) -> dict[str, Any]:
         raise ctx.error("condition_order.sets",
                         f"lists {len(sets)} set(s) but sets_per_participant is {n_sets}; give one condition per set")
     out["set_conditions"] = tuple(sets)
+
+    if "condition_change" in top:
+        out["condition_change"] = _condition_change(ctx, top["condition_change"])
 
     a = _mapping(ctx, top["analysis"], "analysis", {"conditions"}, {"conditions"})
     counted = _list(ctx, a["conditions"], "analysis.conditions", min_len=0)

@@ -84,6 +84,20 @@ condition_order:
   sets: [B, soft-centre, B, stiff-centre, medium-ee, B, soft-ee, stiff-ee,
          B, soft-centre, stiff-centre, B, medium-ee, soft-ee, B, stiff-ee]
 
+# How a condition is applied on the gateway, step by step, each command waiting for its ack (a
+# refused step is asked again every condition_retry_s; set_condition and zero are refused while the
+# base moves). The paper: with the arm attached to the object "the adaptive gain for MRAC would
+# build ... until the joint angles reached steady state. Subsequently, the gain was set to zero".
+# Changing the condition drops the controller's rest pose p_{b->e,0}, so it is captured again (zero).
+# CHOSEN: the settling time (the paper gives none), 2 s; it is a procedure wait, so the time scale
+# shortens it in tests.
+condition_change:
+  - set_condition
+  - mrac_settle
+  - {wait_s: 2.0}
+  - mrac_freeze
+  - zero
+
 # The sets that enter the paper's comparison: those run under B.
 analysis:
   conditions: [B]

@@ -62,16 +62,22 @@ class Steps:
         for st in self.engine.tick(self.now, (0.0, 0.0, 0.0)):
             self.commit(st)
 
-    def ack(self):
-        return self.do("gateway_ack", purpose=self.engine.snapshot()["pending"], ok=True)
+    def apply_condition(self, study) -> None:
+        """Ack every gateway command of the condition change and let its waits pass."""
+        state = self.engine.state
+        while self.engine.state == state:
+            if self.engine.snapshot()["pending"] is not None:
+                assert self.do("gateway_ack", purpose=self.engine.snapshot()["pending"], ok=True).accepted
+            else:
+                self.wait(study.pause_s)
 
     def to_tasks(self, study) -> None:
         self.commit(self.engine.start(self.now))
         self.do("consent")
         self.do("survey_answered", questionnaire="pre", answers={i.id: 3 for i in study.pre.items})
-        self.ack()
+        self.apply_condition(study)
         self.do("end_familiarization")
-        self.ack()
+        self.apply_condition(study)
         self.do("headset_connected")
         self.do("gateway_ready")
         assert self.do("confirm_support_removed").accepted

@@ -47,8 +47,10 @@ class Peers:
 
     def __init__(self, policy: ScriptedPolicy | None = None) -> None:
         self.stream_port, self.request_port = free_port(), free_port()
+        # deadman 1 s (the real one: 0.2 s): on a busy test machine a short stall of the server must
+        # not stop the robot mid-task; a killed server still stops it.
         self.gateway = SimGateway(headset_stream_port=self.stream_port, speed_mps=40.0, reaction_s=0.01,
-                                  rate_hz=200.0).start()
+                                  rate_hz=200.0, deadman_s=1.0).start()
         self.headset = HeadsetSim("127.0.0.1", self.stream_port, self.request_port, client_id="headset-1",
                                   policy=policy or ScriptedPolicy(seed=5))
         self.headset.connect()
@@ -237,9 +239,11 @@ def test_sigkill_at_any_point_then_resume_loses_nothing_and_counts_nothing_twice
     pid, sid = new_session(data)
     p = peers(ScriptedPolicy(seed=2, answer_delay_s=0.15))
     script = tmp_path / "script.yaml"
-    script.write_text(AUTO.read_text().replace(
-        "- {when: {state: support_return}, do: confirm_support_returned}",
-        "- {when: {state: support_return}, after_s: 0.1, do: confirm_support_returned}"), encoding="utf-8")
+    auto = AUTO.read_text()
+    slow_return = auto.replace("- {when: {state: support_return}, do: confirm_support_returned}",
+                               "- {when: {state: support_return}, after_s: 0.1, do: confirm_support_returned}")
+    assert slow_return != auto
+    script.write_text(slow_return, encoding="utf-8")
     log = tmp_path / "serve.log"
 
     def state() -> tuple[str, int, int]:
@@ -434,3 +438,58 @@ def test_console_tlx_form_checks_each_value_before_sending():
     text = "\n".join(out)
     assert "'52' is not one of 0..100 in steps of 5" in text and "'105' is not one of" in text
     assert "'3' is not one of 1..2" in text
+
+
+def _mini_study(path: Path) -> Path:
+    """The paper's study reduced to one set of two tasks (t_x+, t_x-) for a real-time gateway."""
+    text = PAPER.read_text(encoding="utf-8")
+    start, end = text.index("task_sets:\n"), text.index("# Where the workspace centre")
+    text = text[:start] + ("task_sets:\n  name: two\n  tasks:\n    - {name: t_x+, dx: 1, dy: 0}\n"
+                           "    - {name: t_x-, dx: -1, dy: 0}\n  workspace: {half_extent_x: 1, half_extent_y: 1}\n"
+                           "  end_at_start: true\n\n") + text[end:]
+    text = text.replace("sets_per_participant: 16", "sets_per_participant: 1")
+    i = text.index("condition_order:\n")
+    j = text.index("]", text.index("  sets: [", i)) + 1
+    path.write_text(text[:i] + "condition_order:\n  scheme: fixed\n  sets: [B]" + text[j:], encoding="utf-8")
+    return path
+
+
+@pytest.mark.skipif(os.environ.get("COMANIP_TEST_REAL_GATEWAY") != "1",
+                    reason="opt-in (COMANIP_TEST_REAL_GATEWAY=1): `comanip gateway --sim` runs in real time and its "
+                           "simulated ODrives fault (watchdog, stale encoders) when the PC is starved of CPU")
+def test_a_session_against_the_real_gateway_in_simulation(tmp_path):
+    """`comanip gateway --sim` (the paper's controllers on the simulated robot, in real time)."""
+    study = _mini_study(tmp_path / "mini.yaml")
+    hs, hr = free_port(), free_port()
+    gateway = subprocess.Popen([sys.executable, "-m", "comanip", "gateway", "--sim", "--command-port", "0",
+                                "--state-port", "0", "--goal-from", f"tcp://127.0.0.1:{hs}"],
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT)
+    headset = HeadsetSim("127.0.0.1", hs, hr, client_id="headset-1", policy=ScriptedPolicy(seed=1))
+    stop = threading.Event()
+    thread = threading.Thread(target=lambda: [headset.step(5) for _ in iter(stop.is_set, True)], daemon=True)
+    try:
+        line = gateway.stdout.readline()  # "gateway: command tcp://127.0.0.1:P state tcp://127.0.0.1:Q ..."
+        ports = [int(w.rsplit(":", 1)[1]) for w in line.split() if w.startswith("tcp://")]
+        assert len(ports) == 2, line
+        headset.connect()
+        thread.start()
+        data = tmp_path / "data"
+        run = comanip("serve", "--study", study, "--data", data, "--time-scale", "0.1", "--script", AUTO,
+                      "--headset-stream-port", hs, "--headset-request-port", hr, "--gateway-command-port", ports[0],
+                      "--gateway-state-port", ports[1], "--no-record", timeout=120)
+        assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+        status = db_rows(data, "SELECT status FROM sessions")
+        assert status == [("completed",)]
+        trials = db_rows(data, "SELECT task, status, completed_ns - go_ns, path_length_m FROM trials ORDER BY trial_id")
+        done = [t for t in trials if t[1] == "completed"]
+        plan = json.loads(db_rows(data, "SELECT plan FROM sessions")[0][0])
+        assert [t[0] for t in done] == [t["task"] for t in plan["sets"][0]["tasks"]]
+        assert all(t[2] > 0 and t[3] > 0.5 for t in done)  # the simulated robot really carried the CMO ~1 m
+        assert db_rows(data, "SELECT COUNT(*) FROM tlx")[0][0] == 1
+    finally:
+        stop.set()
+        if thread.is_alive():
+            thread.join(timeout=5)
+        headset.close(goodbye=False)
+        gateway.send_signal(signal.SIGTERM)
+        gateway.wait(timeout=30)

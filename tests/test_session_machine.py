@@ -72,7 +72,24 @@ class Driver:
         return [self._check(s) for s in self.engine.tick(self.now, (0.0, 0.0, 0.0))]
 
     def ack_condition(self, ok: bool = True, reason: str = "") -> Step:
+        """Ack the gateway command the engine waits for."""
         return self.do("gateway_ack", purpose=self.engine.snapshot()["pending"], ok=ok, reason=reason)
+
+    def apply_condition(self) -> list[GatewayCommand]:
+        """Ack every step of the study's condition_change (and let its waits pass); the commands sent."""
+        state = self.engine.state
+        assert state in ("familiarization_setup", "applying_condition")
+        sent = []
+        while self.engine.state == state:
+            if self.engine.snapshot()["pending"] is not None:
+                step = self.ack_condition()
+            else:
+                steps = self.wait(self.study.pause_s)  # longer than the scaled settling wait
+                assert steps, "the settling wait did not end"
+                step = steps[-1]
+            assert step.accepted
+            sent += [a for a in step.actions if isinstance(a, GatewayCommand)]
+        return sent
 
     def answers(self, qid: str, value: int = 4) -> dict[str, int]:
         return {i.id: min(value, i.range[1]) for i in self.study.questionnaire(qid).items}
@@ -84,9 +101,9 @@ class Driver:
     def to_support_removal(self) -> None:
         assert self.do("consent").accepted
         assert self.do("survey_answered", questionnaire="pre", answers=self.answers("pre")).accepted
-        assert self.ack_condition().accepted
+        self.apply_condition()
         assert self.do("end_familiarization").accepted
-        assert self.ack_condition().accepted
+        self.apply_condition()
         self.ready()
         assert self.engine.state == "support_removal"
 
@@ -133,7 +150,7 @@ def test_a_whole_session_follows_the_procedure(study):
         run_set(d)
         if k < 15:
             assert d.engine.state == "applying_condition"
-            assert d.ack_condition().accepted
+            d.apply_condition()
     assert d.engine.state == "post_survey"
     assert d.do("survey_answered", questionnaire="post", answers=d.answers("post", 3)).accepted
     assert d.engine.state == "ended"
@@ -181,9 +198,9 @@ def test_support_removal_needs_the_robot_and_the_headset(study):
     d = Driver(study)
     assert d.do("consent").accepted
     d.do("survey_answered", questionnaire="pre", answers=d.answers("pre"))
-    d.ack_condition()
+    d.apply_condition()
     d.do("end_familiarization")
-    d.ack_condition()
+    d.apply_condition()
     step = d.do("confirm_support_removed")
     assert not step.accepted and "robot is not ready" in step.reason
     d.do("gateway_ready")
@@ -197,7 +214,7 @@ def test_a_refused_condition_is_sent_again_after_the_retry_time(study):
     d = Driver(study)
     d.do("consent")
     d.do("survey_answered", questionnaire="pre", answers=d.answers("pre"))
-    d.ack_condition()
+    d.apply_condition()
     step = d.do("end_familiarization")
     sent = [a for a in step.actions if isinstance(a, GatewayCommand)]
     assert [a.command for a in sent] == ["set_condition"]
@@ -212,8 +229,38 @@ def test_a_refused_condition_is_sent_again_after_the_retry_time(study):
     # a stale ack for something else does not move the session
     assert d.do("gateway_ack", purpose="operator:arm", ok=True).accepted
     assert d.engine.state == "applying_condition"
-    d.ack_condition()
+    d.apply_condition()
     assert d.engine.state == "support_removal" and d.engine.snapshot()["refusal"] == ""
+
+
+def test_a_condition_is_applied_step_by_step_as_the_study_says(study):
+    assert [st.command for st in study.condition_change] == ["set_condition", "mrac_settle", None, "mrac_freeze",
+                                                              "zero"]
+    d = Driver(study)
+    d.do("consent")
+    first = d.do("survey_answered", questionnaire="pre", answers=d.answers("pre"))
+    sent = [a for a in first.actions if isinstance(a, GatewayCommand)]
+    sent += d.apply_condition()
+    assert [a.command for a in sent] == ["set_condition", "mrac_settle", "mrac_freeze", "zero"]
+    assert sent[0].condition == study.condition(study.familiarization_condition).to_payload()
+    assert all(a.condition is None for a in sent[1:])
+    assert d.engine.state == "familiarization"
+    # a stale ack of an earlier step, and the settling wait frozen by a pause
+    d.do("end_familiarization")
+    set_ack = d.engine.snapshot()["pending"]
+    d.ack_condition()
+    assert d.do("gateway_ack", purpose=set_ack, ok=True).accepted  # repeated: recorded, ignored
+    assert d.engine.snapshot()["change_step"] == 1
+    d.ack_condition()
+    assert d.engine.snapshot()["pending"] is None  # waiting for the arm to settle
+    d.do("pause")
+    d.wait(10 * study.pause_s)
+    assert d.engine.snapshot()["change_step"] == 2
+    d.do("resume")
+    d.wait(study.pause_s)
+    assert d.engine.snapshot()["change_step"] == 3
+    d.apply_condition()
+    assert d.engine.state == "support_removal"
 
 
 def test_abort_keeps_the_attempt_and_runs_the_task_again(study):
@@ -355,7 +402,7 @@ def test_first_set_weights_score_every_later_set(study):
     # every pair once, in a shuffled order with shuffled sides
     assert sorted(tuple(sorted(p)) for p in p0["pairs"]) == sorted(tuple(sorted(p)) for p in PAIRS)
     d.tlx()
-    d.ack_condition()
+    d.apply_condition()
     run_set(d)
     r0, r1 = d.records(TlxRecord)
     assert r0.pairs_shown and not r1.pairs_shown and r1.choices == []
@@ -391,13 +438,17 @@ def test_restart_while_applying_a_condition_sends_it_again(study):
     d = Driver(study)
     d.do("consent")
     d.do("survey_answered", questionnaire="pre", answers=d.answers("pre"))
-    d.ack_condition()
+    d.apply_condition()
     d.do("end_familiarization")
     e2 = Engine(study, d.plan, session_id="S-1", participant_id="P-TEST01", snapshot=d.engine.snapshot())
     d.engine = e2
     step = d.do("restarted")
     assert [a.command for a in step.actions if isinstance(a, GatewayCommand)] == ["set_condition"]
     d.ack_condition()
+    d.ack_condition()  # mrac_settle: then the settling wait, frozen while paused
+    assert d.wait(10 * study.pause_s) == [] and e2.state == "applying_condition"
+    assert d.do("resume").accepted
+    d.apply_condition()
     assert e2.state == "support_removal"
 
 
@@ -440,7 +491,7 @@ def test_familiarization_ends_at_its_limit(study):
     d = Driver(study)
     d.do("consent")
     d.do("survey_answered", questionnaire="pre", answers=d.answers("pre"))
-    d.ack_condition()
+    d.apply_condition()
     assert d.engine.state == "familiarization"
     d.wait(study.familiarization_s / 2)
     assert d.engine.state == "familiarization"
