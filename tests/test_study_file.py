@@ -60,7 +60,7 @@ def test_paper_questionnaires_hold_the_papers_items():
 def test_every_chosen_value_is_marked_and_explained():
     # the paper does not give these; the file must say they were chosen
     for key in ("seed:", "form_version:", "k_p", "goal_z:", "position_tolerance_m:", "weighting:",
-                "condition_retry_s:"):
+                "condition_retry_s:", "{wait_s: 2.0}"):
         line = next(i for i, text in enumerate(PAPER_TEXT.splitlines()) if key in text)
         above = "\n".join(PAPER_TEXT.splitlines()[max(0, line - 12):line + 1])
         assert "CHOSEN" in above, f"{key} is not marked as chosen"
@@ -99,6 +99,10 @@ def _line_of(fragment: str, text: str) -> int:
     ("    - {name: t_xy-+, dx: -1, dy:  1}", "    - {name: t_xy-+, dx: -1, dy:  5}",
      "task_sets.tasks[7].dy", "t_xy-+", "longer than the region"),
     ("  dwell_s: 0.5", "  dwell_s: 0.5\n  hold_s: 2", "completion.hold_s", "hold_s", "unknown field"),
+    ("  - {wait_s: 2.0}", "  - {wait_s: -1}", "condition_change[2].wait_s", "wait_s: -1", "must be >= 0"),
+    ("condition_change:\n  - set_condition\n", "condition_change:\n  - zero\n  - set_condition\n",
+     "condition_change", "condition_change:", "must start with set_condition"),
+    ("  - mrac_freeze\n", "  - mrac_defrost\n", "condition_change[3]", "mrac_defrost", "must be one of"),
 ])
 def test_errors_name_the_file_the_line_and_the_field(tmp_path, old, new, field, fragment, message):
     err = _bad(old, new, tmp_path)
