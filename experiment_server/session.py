@@ -337,6 +337,11 @@ def state_diagram() -> str:
         "While the session is paused only `resume`, `note`, `end_early`, `gateway`, answers and",
         "peer events are taken, and the phase timers are frozen.",
         "",
+    ]
+    lines += [f"From every state but `ended`, `{r.event}` leads to `{r.target}` (not drawn)." for r in TABLE
+              if r.state == "*" and r.target != "="]
+    lines += [
+        "",
         "```mermaid",
         "stateDiagram-v2",
         "    [*] --> consent",
