@@ -300,8 +300,9 @@ def detect_faults(health: Health, limits: SupervisorLimits, now_ns: int, state: 
             faults.append(Fault(FaultCode.STALE_POSE, detail))
     for axis in health.axes:
         # An idle axis whose watchdog expired (the gateway was late, or just started) is no hazard
-        # while disarmed, and the driver clears exactly that on enable: it must not block arming.
-        if axis.axis_error and not (axis.watchdog_only and state is State.DISARMED):
+        # before the drives are enabled, and the driver's enable clears exactly that (or fails,
+        # which is a fault): it must not block arming. While RUNNING it is a fault.
+        if axis.axis_error and not (axis.watchdog_only and state in (State.DISARMED, State.ARMED)):
             text = f" ({axis.error_text})" if axis.error_text else ""
             faults.append(Fault(FaultCode.ODRIVE_ERROR, f"axis {axis.name} error 0x{axis.axis_error:x}{text}"))
         age = _age_s(now_ns, axis.heartbeat_ns)

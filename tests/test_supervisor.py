@@ -337,6 +337,7 @@ def test_an_expired_watchdog_on_an_idle_axis_does_not_block_arming_but_stops_a_r
     expired = (AxisHealth("fl_wheel", 0x800, "WATCHDOG_TIMER_EXPIRED", False, T0, watchdog_only=True),)
     sup = Supervisor()
     assert sup.request(Event.ARM, T0, healthy(T0, axes=expired), READY).ok  # the driver clears it on enable
+    assert sup.step(move(0.0), healthy(T0 + MS, axes=expired), T0 + MS).state is State.ARMED
     other = (AxisHealth("fl_wheel", 0x840, "MOTOR_FAILED|WATCHDOG_TIMER_EXPIRED", False, T0),)
     assert not Supervisor().request(Event.ARM, T0, healthy(T0, axes=other), READY).ok
     run, t = running()
