@@ -45,12 +45,12 @@ def free_port() -> int:
 class Peers:
     """The simulated gateway and headset, running until `close()`."""
 
-    def __init__(self, policy: ScriptedPolicy | None = None) -> None:
+    def __init__(self, policy: ScriptedPolicy | None = None, deadman_s: float = 1.0) -> None:
         self.stream_port, self.request_port = free_port(), free_port()
-        # deadman 1 s (the real one: 0.2 s): on a busy test machine a short stall of the server must
-        # not stop the robot mid-task; a killed server still stops it.
+        # By default a deadman of 1 s (the real one: 0.2 s), so that a short stall of the server on a
+        # busy test machine does not stop the robot mid-task; the crash test uses the real 0.2 s.
         self.gateway = SimGateway(headset_stream_port=self.stream_port, speed_mps=40.0, reaction_s=0.01,
-                                  rate_hz=200.0, deadman_s=1.0).start()
+                                  rate_hz=200.0, deadman_s=deadman_s).start()
         self.headset = HeadsetSim("127.0.0.1", self.stream_port, self.request_port, client_id="headset-1",
                                   policy=policy or ScriptedPolicy(seed=5))
         self.headset.connect()
@@ -78,8 +78,8 @@ class Peers:
 def peers():
     made: list[Peers] = []
 
-    def make(policy: ScriptedPolicy | None = None) -> Peers:
-        made.append(Peers(policy))
+    def make(policy: ScriptedPolicy | None = None, deadman_s: float = 1.0) -> Peers:
+        made.append(Peers(policy, deadman_s))
         return made[-1]
     yield make
     for p in made:
@@ -237,7 +237,7 @@ def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
 def test_sigkill_at_any_point_then_resume_loses_nothing_and_counts_nothing_twice(tmp_path, peers):
     data = tmp_path / "data"
     pid, sid = new_session(data)
-    p = peers(ScriptedPolicy(seed=2, answer_delay_s=0.15))
+    p = peers(ScriptedPolicy(seed=2, answer_delay_s=0.15), deadman_s=0.2)
     script = tmp_path / "script.yaml"
     auto = AUTO.read_text()
     slow_return = auto.replace("- {when: {state: support_return}, do: confirm_support_returned}",
