@@ -288,37 +288,14 @@ def _loopback(host: str) -> bool:
 
 
 def _recorder(session: OpenSession, *, live: bool) -> Any:
-    """The MCAP + rerun recorder (experiment_server.recording) behind the runner's hooks."""
-    from experiment_server.recording import SessionRecorder
-    from experiment_server.recording.manifest import build_manifest, write_manifest
-    from experiment_server.runner import NullRecorder
+    """The MCAP + rerun recorder (experiment_server.recording) behind the runner's hooks.
+
+    A resumed session's earlier recording is salvaged and merged, never overwritten.
+    """
+    from experiment_server.recording.hooks import FolderRecorder
 
     study_copy = session.folder / "study.yaml"
     if not study_copy.exists():
         study_copy.write_text(session.row.study_text, encoding="utf-8")
-
-    class _Hooks(NullRecorder):
-        def __init__(self) -> None:
-            self.rec = SessionRecorder(session.folder, session_id=session.session_id, live=live)
-            self.offsets: dict[str, dict[str, int]] = {}
-            self._manifest()
-
-        def _manifest(self) -> None:
-            write_manifest(session.folder, build_manifest(
-                session_id=session.session_id, participant_id=session.participant_id, study_path=study_copy,
-                seeds={"study_seed": session.study.seed, "plan_seed": session.row.plan_seed},
-                hosts={"experiment_server": "operator-pc"}, clock_offsets=self.offsets,
-                extra={"time_scale": session.row.time_scale}))
-
-        def on_message(self, link: str, direction: str, message: Any, peer: str | None) -> None:
-            self.rec.record(link, message, direction=direction, peer=peer)  # type: ignore[arg-type]
-
-        def on_clock_offset(self, peer: str, offset_ns: int) -> None:
-            self.rec.set_peer_offset(peer, offset_ns)
-            self.offsets[peer] = {"offset_ns": offset_ns}
-
-        def close(self) -> None:
-            self.rec.close()
-            self._manifest()
-
-    return _Hooks()
+    return FolderRecorder(session, study_path=study_copy, live=live, hosts={"experiment_server": "operator-pc"},
+                          manifest_extra={"time_scale": session.row.time_scale})
