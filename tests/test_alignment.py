@@ -138,3 +138,14 @@ def test_refusals_are_valid_payloads_and_the_session_record_is_json() -> None:
     assert record["points"] == points
     assert record["limits"]["max_rms_m"] == 0.02
     assert len(record["matrix"]) == 4
+
+
+@pytest.mark.parametrize("scale", [1e150, 1e200, 1e300])
+def test_absurd_coordinates_are_refused_not_raised(scale: float) -> None:
+    # Valid JSON numbers, but not metres in a lab: overflow must become a refusal with a valid payload.
+    p = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [1.0, 1.0, 0]]) * scale
+    fit = fit_rigid(p, p[::-1])
+    assert not fit.ok
+    check_payload("alignment_result", fit.to_payload())
+    if scale >= 1e200:  # squares overflow: no fit at all (1e150 still fits, with an absurd residual)
+        assert "too far from the origin" in fit.reason

@@ -108,6 +108,16 @@ def fit_rigid(tracking: Sequence[Point], headset: Sequence[Point],
     n = len(p)
     if n < limits.min_points:
         return _refusal(f"need at least {limits.min_points} point pairs, got {n}", n)
+    try:
+        # Coordinates so large that squaring them overflows are not metres in a lab; refuse
+        # them instead of letting the SVD fail or an infinite residual reach the reply.
+        with np.errstate(over="raise", invalid="raise"):
+            return _fit_checked(p, q, n, limits)
+    except (FloatingPointError, np.linalg.LinAlgError):
+        return _refusal("the points are too far from the origin to fit (coordinates must be metres)", n)
+
+
+def _fit_checked(p: np.ndarray, q: np.ndarray, n: int, limits: AlignmentLimits) -> AlignmentFit:
     for name, pts in (("tracking", p), ("headset", q)):
         spread = _spread_from_line(pts)
         if spread < limits.min_spread_m:
