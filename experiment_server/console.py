@@ -251,7 +251,7 @@ class InteractiveConsole:
 
     def poll(self, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
         shown = (view.state, view.paused, view.set_index, view.task_index, view.attempt, view.headsets,
-                 view.gateway.supervisor, view.gateway.ready, view.refusal)
+                 view.gateway.supervisor, view.gateway.ready, view.refusal, view.alignment)
         now = self._clock()
         running = view.trial_elapsed_s is not None or view.timer_s is not None
         if shown != self._shown or (running and self._form is None and now - self._last_status >= self._status_every_s):
@@ -385,6 +385,7 @@ def format_view(v: RunnerView) -> str:
     elif v.timer_s is not None:
         parts.append(f"timer {v.timer_s:.1f} s")
     parts.append(f"headset: {', '.join(v.headsets) or 'none'}")
+    parts.append(f"frames: {v.alignment or 'not aligned'}")
     if v.refusal:
         parts.append(f"gateway refused the condition ({v.refusal}); asking again")
     g = v.gateway

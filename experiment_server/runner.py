@@ -11,6 +11,12 @@ the step's records and the engine's new snapshot are committed to the study data
 transaction first, and only then are its actions performed (messages published, gateway
 commands sent, headset acks, recorder hooks). See docs/running-a-study.md.
 
+Frame alignment (`alignment_points` from a headset) is answered here, not by the engine: it
+changes no session state. The fit (unity_bridge/alignment.py) is pure; an accepted fit is
+written to the session folder as alignment.json (atomically) and journaled as the session event
+"alignment_stored" before the headset is told `alignment_result` ok; a refused fit writes nothing
+and is answered with the reason.
+
 The recorder plugs in through `Recorder` (hooks with no-op defaults in `NullRecorder`):
 `on_message(link, direction, message, peer)` sees every message on every link ("stream" for
 what the server publishes to headsets, "headset" for requests and replies, "gateway" for both
@@ -20,6 +26,7 @@ trial/set/session hooks see the committed records.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -34,20 +41,24 @@ from experiment_server.gateway_link import (GatewayAcked, GatewayClock, GatewayH
                                             GatewayState)
 from experiment_server.session import (OPERATOR_ACTIONS, EventRecord, GatewayCommand, OperatorRecord, Publish,
                                        SessionEnd, SetBegin, SetEnd, Step, TrialEnd, TrialStart, Event)
-from experiment_server.sessions import OpenSession, utc_now
+from experiment_server.sessions import OpenSession, utc_now, write_json_atomic
 from protocols.codec import Encoder, Message
 from protocols.poses import planar
 from protocols.schema import envelope_validator, message_types, payload_validator
+from unity_bridge.alignment import AlignmentFit, AlignmentLimits, fit_from_payload
+from unity_bridge.alignment import to_json as alignment_record
 from unity_bridge.server import (ClockEstimated, HeadsetConnected, HeadsetDropped, HeadsetLink, HeadsetRejoined,
                                  HeadsetRequest)
 
-__all__ = ["NullRecorder", "Recorder", "Runner", "RunnerView", "UnknownAction", "gateway_tap", "headset_tap"]
+__all__ = ["ALIGNMENT_FILE", "NullRecorder", "Recorder", "Runner", "RunnerView", "UnknownAction", "gateway_tap",
+           "headset_tap"]
 
 log = logging.getLogger("comanip.runner")
 
 UI_TIMER_INTERVAL_NS = 100_000_000   # the headset's task timer and pause countdown, 10 Hz
 SLOW_TURN_NS = 100_000_000           # a loop turn this long delays the gateway's deadman heartbeat: say so
 TYPED_ACTIONS = ("tlx", "survey")     # answers typed at the console
+ALIGNMENT_FILE = "alignment.json"     # the accepted headset <- tracking fit, in the session folder
 
 
 class UnknownAction(ValueError):
@@ -124,6 +135,7 @@ class RunnerView:
     ended: bool
     ended_status: str | None
     refusal: str = ""  # the gateway's last refusal of the condition being applied
+    alignment: str = ""  # frame alignment: "" none yet, else how the last one went
 
 
 class Runner:
@@ -131,7 +143,7 @@ class Runner:
 
     def __init__(self, session: OpenSession, db: StudyDb, headset: HeadsetLink, gateway: GatewayLink, *,
                  recorder: Recorder | None = None, clock_ns: Callable[[], int] = time.monotonic_ns,
-                 utc: Callable[[], str] = utc_now) -> None:
+                 utc: Callable[[], str] = utc_now, alignment_limits: AlignmentLimits | None = None) -> None:
         self.session = session
         self.db = db
         self.headset = headset
@@ -151,6 +163,8 @@ class Runner:
         self.headset.set_session_id(session.session_id)
         self.finished = False
         self.slow_turns = 0
+        self.alignment_limits = alignment_limits or AlignmentLimits()
+        self._alignment = self._stored_alignment()
         # Compile every validator now: compiling one on its first use mid-session takes long enough
         # (tens of ms each on a busy PC) to starve the heartbeat the gateway's deadman watches.
         envelope_validator()
@@ -247,7 +261,7 @@ class Runner:
             timer_s=e.timer_seconds(snap, now), completed_trials=snap["completed_trials"],
             headsets=tuple(c.client_id for c in self.headset.clients() if c.live), gateway=self.gateway.health(),
             prompt=e.current_prompt(), ended=e.ended, ended_status=snap["ended_status"],
-            refusal=snap.get("refusal", ""))
+            refusal=snap.get("refusal", ""), alignment=self._alignment)
 
     # -- commit, then act --------------------------------------------------------------------
 
@@ -309,10 +323,57 @@ class Runner:
             elif msg.type == "survey_answer":
                 step = self._feed("survey_answered", {"questionnaire": p["questionnaire"], "answers": p["answers"],
                                                       "prompt_id": p["prompt_id"], "source": "headset"})
+            elif msg.type == "alignment_points":
+                self._align(ev.client_id, msg)
+                return
             else:
                 self.headset.ack(ev.client_id, msg, False, f"{msg.type} is not handled by the experiment server")
                 return
             self.headset.ack(ev.client_id, msg, step.accepted, step.reason[:256])
+
+    # -- frame alignment ---------------------------------------------------------------------
+
+    def _align(self, client_id: str, msg: Message) -> None:
+        """Fit headset <- tracking; an accepted fit is on disk and journaled before the headset hears ok."""
+        fit = fit_from_payload(msg.payload, self.alignment_limits)
+        payload = fit.to_payload()
+        if fit.ok:
+            try:
+                self._store_alignment(client_id, msg.payload, fit)
+            except OSError as exc:
+                log.error("could not store the frame alignment: %s", exc)
+                payload = {**payload, "ok": False, "reason": f"the server could not store the alignment: {exc}"[:256]}
+        if payload["ok"]:
+            self._alignment = (f"aligned by {client_id}, RMS {fit.rms_residual_m * 100:.1f} cm "
+                               f"over {fit.n_points} points")
+        else:
+            self._alignment = f"refused: {payload['reason']}"
+            log.warning("frame alignment from %s refused: %s", client_id, payload["reason"])
+        self.headset.reply(client_id, "alignment_result", payload)
+
+    def _store_alignment(self, client_id: str, points: dict[str, Any], fit: AlignmentFit) -> None:
+        now = self._clock_ns()
+        record = alignment_record(fit, points, self.alignment_limits, t_ns=now)
+        write_json_atomic(self.session.folder / ALIGNMENT_FILE, {**record, "client_id": client_id,
+                                                                 "session_id": self.session.session_id})
+        result = fit.to_payload()
+        self._apply(Step(True, "", self.engine.state, records=(EventRecord("alignment_stored", self.engine.state, {
+            "client_id": client_id, "file": ALIGNMENT_FILE, "n_points": fit.n_points,
+            "rms_residual_m": fit.rms_residual_m, "max_residual_m": fit.max_residual_m,
+            "rotation": result["rotation"], "translation": result["translation"]}),)))
+
+    def _stored_alignment(self) -> str:
+        """What the console shows about an alignment stored by an earlier run of this session."""
+        path = self.session.folder / ALIGNMENT_FILE
+        try:
+            stored = json.loads(path.read_text(encoding="utf-8"))
+            rms = float(stored["result"]["rms_residual_m"])
+        except FileNotFoundError:
+            return ""
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            log.warning("%s is unreadable (%s): align the frames again", path, exc)
+            return f"{ALIGNMENT_FILE} is unreadable: align again"
+        return f"aligned (stored), RMS {rms * 100:.1f} cm"
 
     def _on_gateway(self, ev: Any) -> None:
         if isinstance(ev, GatewayState):

@@ -9,6 +9,12 @@ frame, so the server's offset estimate is not biased by the frame period.
 
 Prompts (tlx_prompt, survey_prompt) are answered by a policy: `ScriptedPolicy` (seeded,
 deterministic, optional fixed answers from a script file) or `StdinPolicy` (typed).
+
+Frame alignment as the app does it: `send_alignment(pairs)` sends (tracking point, headset
+point) pairs as `alignment_points`; the server's `alignment_result` lands in `replies`.
+`cmo_corners` gives the CMO top's corners at a tracked pose (the app's AddAlignmentCorner) and
+`SIM_ALIGNMENT.pairs` where a headset whose tracking space is that known transform away would
+see them, with noise (`--align`).
 Used as a library (`HeadsetSim`) by tests, the benchmark and the demo, and as
 `comanip headset-sim`.
 """
@@ -17,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import queue
 import random
 import signal
@@ -26,13 +33,14 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Protocol, TextIO
+from typing import Any, Callable, Protocol, Sequence, TextIO
 
 import zmq
 
 from protocols.codec import PROTOCOL_VERSION, Encoder, Inbox, Message, encode_message
 from protocols.headset_rules import HELLO_RETRY_MS, NOT_WELCOMED, SERVER_SILENT_MS
 from protocols.links import HEADSET_REQUEST_PORT, HEADSET_STREAM_PORT, parse_endpoint
+from protocols.poses import yaw_quaternion
 from protocols.transport import (REQUEST_OPTIONS, STREAM_OPTIONS, CurveClientKeys, connect_url,
                                  make_socket)
 from unity_bridge.server import reply_types, stream_types
@@ -45,6 +53,65 @@ SOFTWARE = "comanip-headset-sim 0.1.0"
 
 class ScriptError(ValueError):
     """A bad answer script; the message names the file and the field."""
+
+
+# ---------------------------------------------------------------------------- alignment points
+
+Point = tuple[float, float, float]
+CMO_TOP_M = (1.37, 0.55)  # the paper's CMO, length x width (the Unity component's defaults)
+
+
+def _rotate(q: Sequence[float], v: Sequence[float]) -> Point:
+    """Quaternion (x, y, z, w) applied to a vector: v + 2w (u x v) + 2 u x (u x v)."""
+    ux, uy, uz, w = q
+    vx, vy, vz = v
+    cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    ccx, ccy, ccz = uy * cz - uz * cy, uz * cx - ux * cz, ux * cy - uy * cx
+    return (vx + 2 * (w * cx + ccx), vy + 2 * (w * cy + ccy), vz + 2 * (w * cz + ccz))
+
+
+def cmo_corners(cmo_pose: dict | None, length_m: float = CMO_TOP_M[0], width_m: float = CMO_TOP_M[1]) -> list[Point]:
+    """The CMO top's corners (front-left, front-right, back-right, back-left) in the tracking
+    world at a `cmo_pose` PoseInFrame (None: the CMO at the origin), as the app's
+    AddAlignmentCorner computes the tracking point of each touched corner."""
+    pose = cmo_pose["pose"] if cmo_pose else {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                                               "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+    o, c = pose["orientation"], pose["position"]
+    q = (o["x"], o["y"], o["z"], o["w"])
+    a, b = length_m / 2, width_m / 2
+    out = []
+    for offset in ((a, b, 0.0), (a, -b, 0.0), (-a, -b, 0.0), (-a, b, 0.0)):
+        rx, ry, rz = _rotate(q, offset)
+        out.append((c["x"] + rx, c["y"] + ry, c["z"] + rz))
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class KnownAlignment:
+    """A headset tracking space this far from the tracking world: headset = R(yaw) p + t."""
+
+    yaw_deg: float
+    translation: Point
+
+    @property
+    def rotation(self) -> tuple[float, float, float, float]:
+        return yaw_quaternion(math.radians(self.yaw_deg))
+
+    def pairs(self, tracking: Sequence[Point], noise_m: float = 0.0,
+              rng: random.Random | None = None) -> list[tuple[Point, Point]]:
+        """(tracking point, where the headset sees it) for each point, with Gaussian noise
+        of `noise_m` per axis on the headset side (the controller's touch is not exact)."""
+        rng = rng or random.Random(0)
+        out = []
+        for p in tracking:
+            r = _rotate(self.rotation, p)
+            h = tuple(r[i] + self.translation[i] + rng.gauss(0.0, noise_m) for i in range(3))
+            out.append((tuple(float(v) for v in p), h))
+        return out  # type: ignore[return-value]
+
+
+SIM_ALIGNMENT = KnownAlignment(yaw_deg=30.0, translation=(0.8, -1.5, 0.05))
+"""What `comanip headset-sim --align` pretends: the headset's tracking space turned 30 deg, moved."""
 
 
 # ---------------------------------------------------------------------------- policies
@@ -374,6 +441,22 @@ class HeadsetSim:
         self.sent[msg.seq] = msg
         return msg
 
+    def send_alignment(self, pairs: Sequence[tuple[Sequence[float], Sequence[float]]]) -> Message | None:
+        """Send (tracking point, headset point) pairs, both in protocol axes, as `alignment_points`;
+        the server answers `alignment_result` (see `alignment_result()`)."""
+        def xyz(v: Sequence[float]) -> dict[str, float]:
+            x, y, z = (float(c) for c in v)
+            return {"x": x, "y": y, "z": z}
+
+        sent = self.send("alignment_points", {"pairs": [{"tracking": xyz(t), "headset": xyz(h)} for t, h in pairs]})
+        if sent is not None:
+            self._say(f"sent {len(pairs)} alignment pairs")
+        return sent
+
+    def alignment_result(self) -> Message | None:
+        """The latest `alignment_result` from the server, if any."""
+        return next((r for r in reversed(self.replies) if r.type == "alignment_result"), None)
+
     def ping_server(self, ping_id: int = 0) -> Message | None:
         return self.send("clock_ping", {"ping_id": ping_id, "t1_ns": self._clock_ns()})
 
@@ -585,6 +668,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--until-ended", action="store_true",
                         help="exit (with goodbye) once session_state says the session ended")
     parser.add_argument("--fps", type=float, default=72.0, help="frames per second (default 72, the Quest's)")
+    parser.add_argument("--align", action="store_true",
+                        help="once welcomed, send the CMO's four corners as alignment pairs of a headset space "
+                             f"turned {SIM_ALIGNMENT.yaw_deg:g} deg and moved {SIM_ALIGNMENT.translation} m")
+    parser.add_argument("--align-noise-m", type=float, default=0.002, metavar="M",
+                        help="with --align: noise per axis on the headset points (default 0.002 m; "
+                             "a few cm gets the fit refused)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -599,6 +688,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.fps <= 0:
         print("comanip headset-sim: --fps must be > 0", file=sys.stderr)
+        return 2
+    if not (args.align_noise_m >= 0 and math.isfinite(args.align_noise_m)):
+        print("comanip headset-sim: --align-noise-m must be a number >= 0", file=sys.stderr)
         return 2
     keys = None
     if args.keys is not None:
@@ -629,6 +721,7 @@ def run(args: argparse.Namespace) -> int:
     frame_ms = 1000.0 / args.fps
     started = time.monotonic()
     welcomed_at = dropped_at = None
+    aligned = not args.align
     try:
         while not stop.is_set():
             sim.step(frame_ms)
@@ -637,6 +730,16 @@ def run(args: argparse.Namespace) -> int:
                 break
             if sim.welcomed and welcomed_at is None:
                 welcomed_at = now
+            if sim.welcomed and not aligned:
+                cmo = sim.latest.get("cmo_pose")
+                pairs = SIM_ALIGNMENT.pairs(cmo_corners(cmo.message.payload if cmo else None), args.align_noise_m,
+                                            random.Random(args.seed))
+                aligned = sim.send_alignment(pairs) is not None
+                if aligned:
+                    out(f"[{sim.client_id}] alignment pairs: the CMO's corners "
+                        + ("at its tracked pose" if cmo else "at the origin (no CMO pose received yet)")
+                        + f", headset space turned {SIM_ALIGNMENT.yaw_deg:g} deg and moved "
+                        f"{SIM_ALIGNMENT.translation} m, noise {args.align_noise_m:g} m")
             if args.drop_after is not None and welcomed_at is not None and dropped_at is None \
                     and now - welcomed_at >= args.drop_after:
                 sim.drop()
