@@ -167,3 +167,15 @@ def test_weight_validation_accepts_exactly_the_tallies_of_some_15_picks():
         accepted.add(vec)
     assert accepted == reachable
     assert len(accepted) < sum(1 for v in itertools.product(range(6), repeat=6) if sum(v) == 15)
+
+
+def test_the_tlx_prompt_schema_example_shows_the_subscales_the_server_asks() -> None:
+    # The example feeds docs/protocol.md and the shared vectors the Unity tests read: it must
+    # carry the project's anchors (Performance Good -> Poor), not another tool's.
+    from experiment_server.session import TLX_QUESTIONS
+    from protocols.schema import message_types
+
+    (example,) = message_types()["tlx_prompt"].examples
+    assert example["subscales"] == [
+        {"id": s, "label": tlx.LABELS[s], "question": TLX_QUESTIONS[s],
+         "anchor_low": tlx.ANCHORS[s][0], "anchor_high": tlx.ANCHORS[s][1]} for s in SUBSCALES]

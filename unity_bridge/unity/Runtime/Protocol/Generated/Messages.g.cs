@@ -159,7 +159,7 @@ namespace Comanip.Headset.Protocol
         }
     }
 
-    /// <summary>alignment_result: The server's rigid fit headset &lt;- tracking (Kabsch): rotation, translation and RMS residual, or a refusal when the residual exceeds the limit.</summary>
+    /// <summary>alignment_result: The server's rigid fit headset &lt;- tracking (Kabsch): rotation, translation and RMS residual, or a refusal with the reason (residual over the limit, too few points, points on a line).</summary>
     public sealed class AlignmentResultMsg
     {
         [JsonProperty("ok", Required = Required.Always)]
