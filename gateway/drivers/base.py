@@ -27,6 +27,7 @@ Every driver takes ``clock`` (monotonic ns) so records carry the gateway's time.
 from __future__ import annotations
 
 import enum
+import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
@@ -37,6 +38,47 @@ from typing import ClassVar
 from gateway.kinematics.frames import Pose
 
 Clock = Callable[[], int]
+
+
+class SimulatedDevice(ABC):
+    """What every simulated device shares: run on its own thread (`start()`), or in lockstep with a
+    simulated clock (`start(threaded=False)` + the device's `step_to`); `stop()` is safe twice and
+    the context manager calls it. Subclasses open their link in `start`, then call `_launch`, and
+    close it in `_release`."""
+
+    def __init__(self) -> None:
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _launch(self, threaded: bool, name: str) -> None:
+        if threaded:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+            self._thread.start()
+
+    @abstractmethod
+    def _run(self) -> None:
+        """The device's own loop, until `self._stop` is set."""
+
+    @abstractmethod
+    def _release(self) -> None:
+        """Close the device's socket or bus."""
+
+    @abstractmethod
+    def start(self, *, threaded: bool = True) -> SimulatedDevice: ...
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        self._release()
+
+    def __enter__(self) -> SimulatedDevice:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
 
 class Lifecycle(str, enum.Enum):

@@ -23,7 +23,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
-from gateway.drivers.base import Clock, Status
+from gateway.drivers.base import Clock, SimulatedDevice, Status
 from gateway.drivers.config import NetFtConfig
 from gateway.drivers.netft import NetFtSensor
 from protocols import netft as rdt
@@ -36,7 +36,7 @@ def _zero_wrench(_t_ns: int) -> Sequence[float]:
     return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-class NetFtSimulator:
+class NetFtSimulator(SimulatedDevice):
     def __init__(
         self,
         calibration: rdt.Calibration,
@@ -60,8 +60,7 @@ class NetFtSimulator:
         self._host, self._port = host, port
         self._clock = clock
         self._sock: socket.socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
+        super().__init__()
         self._paused = threading.Event()
         self._lock = threading.Lock()
         self._client: tuple[str, int] | None = None
@@ -84,26 +83,13 @@ class NetFtSimulator:
         self._sock.bind((self._host, self._port))
         self._sock.setblocking(False)
         self._next_ns = self._clock()
-        if threaded:
-            self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="netft-sim", daemon=True)
-            self._thread.start()
+        self._launch(threaded, "netft-sim")
         return self
 
-    def stop(self) -> None:
-        if self._thread is not None:
-            self._stop.set()
-            self._thread.join(timeout=5.0)
-            self._thread = None
+    def _release(self) -> None:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
-
-    def __enter__(self) -> NetFtSimulator:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     def pause(self) -> None:
         """Stop sending without telling the client (a cable pulled)."""

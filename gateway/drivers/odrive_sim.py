@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import can
 
-from gateway.drivers.base import Clock, Status
+from gateway.drivers.base import Clock, SimulatedDevice, Status
 from gateway.drivers.config import OdriveConfig
 from gateway.drivers.odrive import OdriveAxes, from_message, to_message
 from protocols import odrive_can as oc
@@ -103,7 +103,7 @@ class _Node:
         )
 
 
-class OdriveSimulator:
+class OdriveSimulator(SimulatedDevice):
     """A bus of simulated ODrive axes. ``start()`` / ``stop()`` (safe twice) or ``with``.
 
     ``nodes`` are ``(node_id, board)`` or ``(node_id, board, vel_limit)``; without a
@@ -140,8 +140,7 @@ class OdriveSimulator:
                 node.vel_limit = spec[2]  # as set over USB (controller.config.vel_limit)
             self._nodes[node.node_id] = node
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        super().__init__()
         self._bus: can.BusABC | None = None
         self._last_step_ns = 0
 
@@ -174,26 +173,13 @@ class OdriveSimulator:
                 node.last_feed_ns = now  # apply_config() feeds the watchdog at boot
                 node.next_heartbeat_ns = now + (i * self._hb_ns) // max(1, len(self._nodes))
                 node.next_encoder_ns = now + (i * self._enc_ns) // max(1, len(self._nodes))
-        if threaded:
-            self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name=f"odrive-sim-{self.channel}", daemon=True)
-            self._thread.start()
+        self._launch(threaded, f"odrive-sim-{self.channel}")
         return self
 
-    def stop(self) -> None:
-        if self._thread is not None:
-            self._stop.set()
-            self._thread.join(timeout=5.0)
-            self._thread = None
+    def _release(self) -> None:
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
-
-    def __enter__(self) -> OdriveSimulator:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # --------------------------------------------------------- plant / test hooks
 

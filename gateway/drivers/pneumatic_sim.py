@@ -28,7 +28,7 @@ import socket
 import threading
 import time
 
-from gateway.drivers.base import Clock, Status
+from gateway.drivers.base import Clock, SimulatedDevice, Status
 from gateway.drivers.config import PneumaticConfig, PneumaticSimConfig
 from gateway.drivers.pneumatic import MavlinkPressureLink
 from protocols import pneumatic as pn
@@ -37,7 +37,7 @@ _HEARTBEAT_NS = 100_000_000
 _VALVE_FULL_SCALE_PA = 40_000.0  # error at which the valve saturates (PneuDrive kp = 400/40 counts)
 
 
-class PressureControllerSim:
+class PressureControllerSim(SimulatedDevice):
     def __init__(
         self,
         key: bytes,
@@ -69,9 +69,8 @@ class PressureControllerSim:
         self._last_cmd_ns = [0] * joints
         self._peer: tuple[str, int] | None = None
         self._lock = threading.Lock()
-        self._stop = threading.Event()
+        super().__init__()
         self._paused = threading.Event()
-        self._thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
         self._state_ns = int(1e9 / self.sim.state_rate_hz)
         self._last_ns = self._next_state_ns = self._next_hb_ns = 0
@@ -90,26 +89,13 @@ class PressureControllerSim:
         self._sock.setblocking(False)
         now = self._clock()
         self._last_ns = self._next_state_ns = self._next_hb_ns = now
-        if threaded:
-            self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="pressure-sim", daemon=True)
-            self._thread.start()
+        self._launch(threaded, "pressure-sim")
         return self
 
-    def stop(self) -> None:
-        if self._thread is not None:
-            self._stop.set()
-            self._thread.join(timeout=5.0)
-            self._thread = None
+    def _release(self) -> None:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
-
-    def __enter__(self) -> PressureControllerSim:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # ------------------------------------------------------------ plant / tests
 

@@ -76,52 +76,13 @@ HOST_COMMANDS = frozenset({oc.CmdId.ESTOP, oc.CmdId.SET_AXIS_STATE, oc.CmdId.SET
 
 # -- ODrive nodes in lockstep ---------------------------------------------------------------
 
-class LockstepOdriveSimulator(OdriveSimulator):
-    """``OdriveSimulator`` stepped by the world (``step_to``) instead of its own thread."""
-
-    def start(self) -> LockstepOdriveSimulator:
-        if self._bus is not None:
-            return self
-        self._bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
-        now = self._clock()
-        self._last_step_ns = now
-        for i, node in enumerate(self._nodes.values()):
-            node.last_feed_ns = now
-            node.next_heartbeat_ns = now + (i * self._hb_ns) // max(1, len(self._nodes))
-            node.next_encoder_ns = now + (i * self._enc_ns) // max(1, len(self._nodes))
-        return self
-
-    def stop(self) -> None:
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
-
-    def step_to(self, now: int) -> None:
-        """Take the host's frames, advance the motors to `now`, send what is due."""
-        bus = self._bus
-        if bus is None:
-            return
-        msg = bus.recv(timeout=0.0)
-        while msg is not None:
-            with self._lock:
-                replies = self._handle(msg, now)
-            for frame in replies:
-                bus.send(to_message(frame))
-            msg = bus.recv(timeout=0.0)
-        with self._lock:
-            self._step(now)
-            out = self._cyclic(now)
-        for frame in out:
-            bus.send(to_message(frame))
-
-
 class LockstepOdriveAxes(OdriveAxes):
     """The real ODrive driver on a private virtual channel; its waits let the world run."""
 
     def __init__(self, config: OdriveConfig, *, clock: Clock, idle: Idle) -> None:
         super().__init__(config, clock=clock)
         self._channel = f"{config.channel}/lockstep-{id(self):x}"
-        self.simulator = LockstepOdriveSimulator.from_config(config, channel=self._channel, clock=clock)
+        self.simulator = OdriveSimulator.from_config(config, channel=self._channel, clock=clock)
         self._idle = idle
 
     @property
@@ -129,7 +90,7 @@ class LockstepOdriveAxes(OdriveAxes):
         return self._channel
 
     def _connect(self) -> Status:
-        self.simulator.start()
+        self.simulator.start(threaded=False)  # stepped by the world
         return super()._connect()
 
     def _close(self) -> None:
@@ -148,59 +109,17 @@ class LockstepOdriveAxes(OdriveAxes):
 
 # -- Net F/T boxes in lockstep ----------------------------------------------------------------
 
-class LockstepNetFtSimulator(NetFtSimulator):
-    """``NetFtSimulator`` stepped by the world: answers requests, streams records when due."""
-
-    def start(self) -> LockstepNetFtSimulator:
-        if self._sock is None:
-            import socket
-
-            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            self._sock.bind((self._host, self._port))
-            self._sock.setblocking(False)
-            self._next_ns = self._clock()
-        return self
-
-    def stop(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-
-    def step_to(self, now: int) -> None:
-        sock = self._sock
-        if sock is None:
-            return
-        self._handle_requests(sock)
-        if now < self._next_ns:
-            return
-        self._next_ns = self._next_ns + self._period_ns if now - self._next_ns < self._period_ns else now + self._period_ns
-        if self._client is None or self._paused.is_set():
-            return
-        self._rdt_seq = (self._rdt_seq + 1) % 2**32
-        self._ft_seq = (self._ft_seq + 7000 * self._period_ns // 1_000_000_000) % 2**32
-        record = rdt.RdtRecord(self._rdt_seq, self._ft_seq, self.status, self._counts(now))  # type: ignore[arg-type]
-        if self._remaining is not None:
-            self._remaining -= 1
-            if self._remaining <= 0:
-                self._client = None
-        try:
-            sock.sendto(rdt.encode_record(record), self._client or ("127.0.0.1", 9))
-            self.sent += 1
-        except OSError:
-            pass
-
-
 class LockstepNetFtSensor(NetFtSensor):
     """The real RDT client against a lockstep box on loopback."""
 
     def __init__(self, config: NetFtConfig, name: str, *, clock: Clock, idle: Idle,
                  wrench_source: Callable[[int], Sequence[float]]) -> None:
         super().__init__(config, name, clock=clock)
-        self.simulator = LockstepNetFtSimulator(self.calibration, wrench_source, rate_hz=config.sim_rate_hz, clock=clock)
+        self.simulator = NetFtSimulator(self.calibration, wrench_source, rate_hz=config.sim_rate_hz, clock=clock)
         self._idle = idle
 
     def _connect(self) -> Status:
-        self.simulator.start()
+        self.simulator.start(threaded=False)  # stepped by the world
         self._address = self.simulator.address
         return super()._connect()
 
@@ -313,8 +232,8 @@ class SimWorld:
     plant: PlanarPlant
     leader: SimulatedLeader
     goal_source: GoalSource
-    odrive: LockstepOdriveSimulator
-    netft: dict[str, LockstepNetFtSimulator]
+    odrive: OdriveSimulator
+    netft: dict[str, NetFtSimulator]
     steppers: list[Callable[[int], None]] = field(default_factory=list)  # pressure, poses
     on_step: list[Callable[[int], None]] = field(default_factory=list)  # e.g. the scripted operator
     capture: CanCapture | None = None
