@@ -9,7 +9,9 @@ on stderr and exit status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
+import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -248,7 +250,10 @@ def _serve(args: argparse.Namespace) -> int:
     out = print
     out(f"session {session.session_id} participant {session.participant_id} "
         f"({'resuming at ' + session.row.state if session.row.steps else 'new'}); data in {args.data}")
-    recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live)
+    hosts = {"experiment_server": os.environ.get("COMANIP_HOST_NAME", socket.gethostname()),
+             "headset_link": f"{args.host}:{args.headset_stream_port}",
+             "gateway": f"{args.gateway}:{args.gateway_command_port}"}
+    recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live, hosts=hosts)
     try:
         headset = HeadsetLink(link_config, tap=headset_tap(recorder))
     except (ConfigError, OSError) as exc:
@@ -287,7 +292,7 @@ def _loopback(host: str) -> bool:
     return is_loopback_host(host)
 
 
-def _recorder(session: OpenSession, *, live: bool) -> Any:
+def _recorder(session: OpenSession, *, live: bool, hosts: dict[str, str]) -> Any:
     """The MCAP + rerun recorder (experiment_server.recording) behind the runner's hooks.
 
     A resumed session's earlier recording is salvaged and merged, never overwritten.
@@ -297,5 +302,5 @@ def _recorder(session: OpenSession, *, live: bool) -> Any:
     study_copy = session.folder / "study.yaml"
     if not study_copy.exists():
         study_copy.write_text(session.row.study_text, encoding="utf-8")
-    return FolderRecorder(session, study_path=study_copy, live=live, hosts={"experiment_server": "operator-pc"},
+    return FolderRecorder(session, study_path=study_copy, live=live, hosts=hosts,
                           manifest_extra={"time_scale": session.row.time_scale})

@@ -1,15 +1,13 @@
 """Provenance manifest of a session folder: what produced these files, from what, with which seeds.
 
 Written at session start and rewritten at the end (with the clock offsets seen), atomically, so a
-crash never leaves a half-written manifest. Host names are recorded as the operator configured
-them (device names), never user accounts.
+crash never leaves a half-written manifest. Hosts are the machine names and the link endpoints
+(set COMANIP_HOST_NAME to record a device name instead of the machine's); never user accounts.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
-import os
 import platform
 import subprocess
 import sys
@@ -17,6 +15,8 @@ import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+from experiment_server.sessions import write_json_atomic
 
 MANIFEST_NAME = "manifest.json"
 
@@ -61,13 +61,6 @@ def build_manifest(*, session_id: str, participant_id: str, study_path: Path, se
 
 
 def write_manifest(folder: Path, manifest: dict[str, Any]) -> Path:
-    """Atomic write: a temp file in the same folder, fsync, rename."""
     path = Path(folder) / MANIFEST_NAME
-    tmp = path.with_suffix(".json.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(manifest, f, indent=2, sort_keys=True)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_json_atomic(path, manifest)
     return path
