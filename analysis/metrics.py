@@ -8,8 +8,10 @@ server monotonic ns, the clock of the trial's go and completion times), `x`, `y`
 - path length: the planar length of the CMO path between go and completion. The pose at go and
   at completion is linearly interpolated between the bracketing samples, so the figure does not
   depend on where the sample clock happens to fall relative to the events.
-- scaled path length: path length / the direct distance from the CMO position at go to the
-  goal. 1.0 is the shortest possible path.
+- scaled path length: path length / the direct distance between the trial's start and end points
+  (the CMO position at go and at completion), as the paper defines it, so 1.0 is the shortest
+  possible path. (Dividing by the distance to the goal instead would let a trial that completes
+  inside the position tolerance, short of the goal, score below 1.)
 - world-frame velocities: finite differences in time, no filtering by default (np.gradient:
   second-order central differences, exact for a constant velocity even with uneven sampling);
   optionally a symmetric difference over a fixed span, a moving-average-like smoothing with a
@@ -23,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 NS_PER_S = 1_000_000_000
-# Below this direct distance (m) the scaled path length is undefined (start already at the goal).
+# Below this direct distance (m) the scaled path length is undefined (the CMO barely moved).
 MIN_DIRECT_DISTANCE_M = 0.05
 # An event this close outside the recorded samples (ns) takes the nearest sample's pose.
 EDGE_TOLERANCE_NS = 100_000_000
@@ -106,13 +108,11 @@ def trial_metrics(
     y: np.ndarray,
     go_ns: int,
     completed_ns: int,
-    goal_x: float,
-    goal_y: float,
 ) -> TrialMetrics:
     """Completion time, path length and scaled path length of one completed trial."""
     tc, xc, yc = clip_to_trial(t_ns, x, y, go_ns, completed_ns)
     length = path_length(xc, yc)
-    direct = float(np.hypot(goal_x - xc[0], goal_y - yc[0]))
+    direct = float(np.hypot(xc[-1] - xc[0], yc[-1] - yc[0]))
     scaled = length / direct if direct >= MIN_DIRECT_DISTANCE_M else float("nan")
     return TrialMetrics(
         completion_time_s=(completed_ns - go_ns) / NS_PER_S,

@@ -108,7 +108,7 @@ def trial_result(tr: TrialRecord, velocity_span_s: float) -> tuple[TrialResult, 
     if traj is None:
         return TrialResult(**base, completion_time_s=ct, **no_path, note="no session.mcap"), None, "no session.mcap"
     try:
-        m = metrics.trial_metrics(traj.t_ns, traj.x, traj.y, tr.go_ns, tr.completed_ns, tr.goal_x, tr.goal_y)
+        m = metrics.trial_metrics(traj.t_ns, traj.x, traj.y, tr.go_ns, tr.completed_ns)
         vx = None
         if tr.task in X_TASKS:
             vx = metrics.trial_x_velocities(traj.t_ns, traj.x, traj.y, tr.go_ns, tr.completed_ns, velocity_span_s)
