@@ -86,7 +86,7 @@ class FolderRecorder(NullRecorder):
     def _salvage_previous_run(self, folder: Path) -> None:
         parts = folder / PARTS
         parts.mkdir(exist_ok=True)
-        n = len(list(parts.glob("*.mcap"))) + 1
+        n = len(list(parts.glob("session.part*[0-9].mcap"))) + 1
         report = recover(folder / MCAP_NAME, parts / f"session.part{n}.mcap")
         log.warning("resumed session: kept %d messages of the previous run in %s/session.part%d.mcap (%s)",
                     report.messages, PARTS, n, report.stopped_at)
@@ -98,7 +98,8 @@ class FolderRecorder(NullRecorder):
         from experiment_server.recording.merge import merge_mcaps
         from experiment_server.recording.replay import mcap_to_rrd
 
-        sources = sorted((folder / PARTS).glob("session.part*[0-9].mcap")) + [folder / MCAP_NAME]
+        parts = (folder / PARTS).glob("session.part*[0-9].mcap")
+        sources = sorted(parts, key=lambda p: int(p.stem.removeprefix("session.part"))) + [folder / MCAP_NAME]
         merged = folder / "session.merged.mcap"
         merge_mcaps(sources, merged)
         os.replace(folder / MCAP_NAME, folder / PARTS / "session.last.mcap")
