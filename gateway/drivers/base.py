@@ -81,6 +81,29 @@ class SimulatedDevice(ABC):
         self.stop()
 
 
+class SimulatedPeer:
+    """Mixin for a real UDP driver whose device is a simulator in the same process: connecting
+    starts the simulator (on its own thread, or in lockstep when `sim_threaded` is False) and points
+    the driver at its address; closing stops it. Put it before the driver class in the bases."""
+
+    simulator: SimulatedDevice
+    sim_threaded: bool = True
+
+    def _connect(self) -> Status:
+        self.simulator.start(threaded=self.sim_threaded)
+        self._address = self.simulator.address  # type: ignore[attr-defined]
+        status = super()._connect()  # type: ignore[misc]
+        if not self._link_open():  # type: ignore[attr-defined]
+            self.simulator.stop()
+        return status
+
+    def _close(self) -> None:
+        try:
+            super()._close()  # type: ignore[misc]
+        finally:
+            self.simulator.stop()
+
+
 class Lifecycle(str, enum.Enum):
     CLOSED = "closed"
     CONNECTED = "connected"

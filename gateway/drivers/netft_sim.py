@@ -23,7 +23,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
-from gateway.drivers.base import Clock, SimulatedDevice, Status
+from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, Status
 from gateway.drivers.config import NetFtConfig
 from gateway.drivers.netft import NetFtSensor
 from protocols import netft as rdt
@@ -174,7 +174,7 @@ class NetFtSimulator(SimulatedDevice):
                     self._bias = self._counts(self._clock())  # type: ignore[assignment]
 
 
-class SimulatedNetFtSensor(NetFtSensor):
+class SimulatedNetFtSensor(SimulatedPeer, NetFtSensor):
     """The ``netft_sim`` back end: the real client against a simulated box on loopback."""
 
     def __init__(self, config: NetFtConfig, name: str, *, clock: Clock = time.monotonic_ns,
@@ -182,16 +182,4 @@ class SimulatedNetFtSensor(NetFtSensor):
         super().__init__(config, name, clock=clock)
         self.simulator = NetFtSimulator(self.calibration, wrench_source, rate_hz=config.sim_rate_hz, drop=drop)
 
-    def _connect(self) -> Status:
-        self.simulator.start()
-        self._address = self.simulator.address
-        status = super()._connect()
-        if not self._link_open():
-            self.simulator.stop()
-        return status
 
-    def _close(self) -> None:
-        try:
-            super()._close()
-        finally:
-            self.simulator.stop()

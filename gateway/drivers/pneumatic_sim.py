@@ -28,7 +28,7 @@ import socket
 import threading
 import time
 
-from gateway.drivers.base import Clock, SimulatedDevice, Status
+from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, Status
 from gateway.drivers.config import PneumaticConfig, PneumaticSimConfig
 from gateway.drivers.pneumatic import MavlinkPressureLink
 from protocols import pneumatic as pn
@@ -234,7 +234,7 @@ class PressureControllerSim(SimulatedDevice):
         return out
 
 
-class SimulatedPressureLink(MavlinkPressureLink):
+class SimulatedPressureLink(SimulatedPeer, MavlinkPressureLink):
     """The ``mavlink_udp_sim`` back end: the real client against ``PressureControllerSim``.
 
     Without ``signing_key_file`` both ends share a fresh random key for the run.
@@ -249,16 +249,4 @@ class SimulatedPressureLink(MavlinkPressureLink):
             sim=config.sim, port=config.controller_port,
         )
 
-    def _connect(self) -> Status:
-        self.simulator.start()
-        self._address = self.simulator.address
-        status = super()._connect()
-        if not self._link_open():
-            self.simulator.stop()
-        return status
 
-    def _close(self) -> None:
-        try:
-            super()._close()
-        finally:
-            self.simulator.stop()

@@ -41,7 +41,7 @@ import numpy as np
 import zmq
 
 from gateway.config import STIFFNESS_PRESETS, LeaderParams, MracGains, PlantParams, StiffnessPreset
-from gateway.drivers.base import Clock, Status
+from gateway.drivers.base import Clock, SimulatedPeer, Status
 from gateway.drivers.config import HardwareConfig, NetFtConfig, OdriveConfig, PneumaticConfig
 from gateway.drivers.netft import NetFtSensor
 from gateway.drivers.netft_sim import NetFtSimulator
@@ -109,7 +109,22 @@ class LockstepOdriveAxes(OdriveAxes):
 
 # -- Net F/T boxes in lockstep ----------------------------------------------------------------
 
-class LockstepNetFtSensor(NetFtSensor):
+class _LockstepPeer(SimulatedPeer):
+    """A UDP driver's simulated device stepped by the world: the driver's waits let the world run,
+    and a late loop catches the device up to now, as a real device would have kept sending."""
+
+    sim_threaded = False
+    _idle: Idle
+
+    def _drain(self, wait_s: float = 0.0) -> None:
+        if wait_s:
+            self._idle(wait_s)
+        else:  # a real device keeps sending while the loop is late: catch it up to now
+            self.simulator.step_to(self._clock())
+        super()._drain(0.0)  # type: ignore[misc]
+
+
+class LockstepNetFtSensor(_LockstepPeer, NetFtSensor):
     """The real RDT client against a lockstep box on loopback."""
 
     def __init__(self, config: NetFtConfig, name: str, *, clock: Clock, idle: Idle,
@@ -118,23 +133,6 @@ class LockstepNetFtSensor(NetFtSensor):
         self.simulator = NetFtSimulator(self.calibration, wrench_source, rate_hz=config.sim_rate_hz, clock=clock)
         self._idle = idle
 
-    def _connect(self) -> Status:
-        self.simulator.start(threaded=False)  # stepped by the world
-        self._address = self.simulator.address
-        return super()._connect()
-
-    def _close(self) -> None:
-        try:
-            super()._close()
-        finally:
-            self.simulator.stop()
-
-    def _drain(self, wait_s: float = 0.0) -> None:
-        if wait_s:
-            self._idle(wait_s)
-        else:  # a real device keeps sending while the loop is late: catch it up to now
-            self.simulator.step_to(self._clock())
-        super()._drain(0.0)
 
 
 # -- CAN capture ------------------------------------------------------------------------------
@@ -403,7 +401,7 @@ class _TrackerFeed:
         return latest
 
 
-class LockstepPressureLink(MavlinkPressureLink):
+class LockstepPressureLink(_LockstepPeer, MavlinkPressureLink):
     """The real MAVLink pressure link against ``PressureControllerSim`` stepped by the world."""
 
     def __init__(self, config: PneumaticConfig, *, clock: Clock, idle: Idle) -> None:
@@ -415,20 +413,3 @@ class LockstepPressureLink(MavlinkPressureLink):
             sim=config.sim, port=config.controller_port, clock=clock)
         self._idle = idle
 
-    def _connect(self) -> Status:
-        self.simulator.start(threaded=False)
-        self._address = self.simulator.address
-        return super()._connect()
-
-    def _close(self) -> None:
-        try:
-            super()._close()
-        finally:
-            self.simulator.stop()
-
-    def _drain(self, wait_s: float = 0.0) -> None:
-        if wait_s:
-            self._idle(wait_s)
-        else:  # a real device keeps sending while the loop is late: catch it up to now
-            self.simulator.step_to(self._clock())
-        super()._drain(0.0)
