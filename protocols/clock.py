@@ -36,8 +36,3 @@ def best_estimate(samples: list[ClockSample]) -> ClockEstimate:
         raise ValueError("no clock samples")
     best = min(samples, key=lambda s: s.delay_ns)
     return ClockEstimate(best.offset_ns, best.delay_ns, len(samples))
-
-
-def to_local_ns(peer_ns: int, offset_ns: int) -> int:
-    """A peer timestamp on our clock, given offset = peer - local."""
-    return peer_ns - offset_ns

@@ -30,11 +30,6 @@ def topic_for(link: Link, type_name: str, direction: Direction = "out", peer: st
     raise ValueError(f"unknown link {link!r}")
 
 
-def type_of(topic: str) -> str:
-    """The message type a (non-Foxglove) topic carries: its last path element."""
-    return topic.rsplit("/", 1)[-1]
-
-
 FOXGLOVE_CMO = "/foxglove/cmo_pose"
 FOXGLOVE_GOAL = "/foxglove/goal_pose"
 FOXGLOVE_BASE = "/foxglove/base_pose"
