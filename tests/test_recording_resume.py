@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import signal
+import time
 from pathlib import Path
 
 from mcap.reader import make_reader
@@ -41,8 +42,8 @@ def test_killed_then_resumed_session_keeps_one_recording(tmp_path, peers):  # no
 
     proc = start_server(data, sid, script, p, log)
     wait_for(data, proc, lambda: session_state(data, sid)[2] >= 20, "20 completed tasks")
-    # let the recorder's once-a-second flush close a chunk holding the goals so far
-    wait_for(data, proc, lambda: session_state(data, sid)[2] >= 28, "28 completed tasks")
+    time.sleep(2.5)  # the recorder's once-a-second flush closes a chunk holding those 20 goals
+    assert proc.poll() is None, "the session ended before the kill"
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert rerun_cli("mcap", "check", str(folder / "session.mcap")).returncode != 0  # killed: no footer
