@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.config import ArmGeometry
-from gateway.kinematics.frames import Pose, quat_conj, quat_from_matrix, quat_mul, quat_to_matrix
+from gateway.kinematics.frames import Pose, Quat, _floats, _qmul, _qunit, quat_from_matrix
 
 __all__ = [
     "ArmFrames",
@@ -39,10 +39,19 @@ _SMALL_PHI = 1e-6
 
 def joint_angles(q_base: np.ndarray, q_tip: np.ndarray) -> tuple[float, float]:
     """(u, v) of one joint from its base- and tip-disk orientations (any common frame)."""
-    r = quat_to_matrix(quat_mul(quat_conj(np.asarray(q_base, dtype=float)), np.asarray(q_tip, dtype=float)))
-    phi = math.acos(min(1.0, max(-1.0, r[2, 2])))
+    return _joint_angles(_floats(q_base, 4), _floats(q_tip, 4))  # type: ignore[arg-type]
+
+
+def _joint_angles(q_base: Quat, q_tip: Quat) -> tuple[float, float]:
+    """``joint_angles`` on float quaternions: only the three entries of R(q_rel) it needs."""
+    bx, by, bz, bw = q_base
+    x, y, z, w = _qunit(_qmul((-bx, -by, -bz, bw), q_tip))
+    r22 = 1 - 2 * (x * x + y * y)
+    r21 = 2 * (y * z + x * w)
+    r02 = 2 * (x * z + y * w)
+    phi = math.acos(min(1.0, max(-1.0, r22)))
     scale = 1.0 if phi < _SMALL_PHI else phi / math.sin(phi)
-    return float(r[2, 1] * scale), float(r[0, 2] * scale)
+    return r21 * scale, r02 * scale
 
 
 def _sinc_terms(phi: float) -> tuple[float, float]:
@@ -107,5 +116,5 @@ def joint_angles_from_frames(joint_bases: Sequence[Pose], joint_tips: Sequence[P
     """q = (u0, v0, u1, v1, ...) from each joint's two disk poses (e.g. its two trackers)."""
     out: list[float] = []
     for base, tip in zip(joint_bases, joint_tips, strict=True):
-        out.extend(joint_angles(base.quaternion, tip.quaternion))
+        out.extend(_joint_angles(base.xyzw, tip.xyzw))
     return np.array(out)

@@ -13,7 +13,8 @@ VIVE tracker poses in the world frame and the fixed tracker-to-body offsets.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import FrozenInstanceError, dataclass
 from enum import Enum
 
 import numpy as np
@@ -30,6 +31,7 @@ __all__ = [
     "quat_mul",
     "quat_to_matrix",
     "reference_point_in_base",
+    "reference_point_xyz",
     "relative_yaw",
     "tracker_pose_from_body",
     "wrap_angle",
@@ -43,18 +45,73 @@ def wrap_angle(a: float) -> float:
     return math.pi if w == -math.pi else w
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a ⊗ b, (x, y, z, w) order."""
+Quat = tuple[float, float, float, float]
+Vec3 = tuple[float, float, float]
+Rot = tuple[float, float, float, float, float, float, float, float, float]  # row-major 3x3
+
+
+# -- float kernels ---------------------------------------------------------------------
+# The control tick composes a handful of poses per tick; numpy's per-call overhead on
+# 3- and 4-element arrays is ~20x the arithmetic, so the math is done on Python floats and
+# arrays are built only where a caller asks for one. The formulas and their order are the
+# numpy versions' (the same IEEE operations), so results agree bit for bit except where
+# numpy's 3x3 matrix-vector product fuses a multiply-add (there they differ in the last bit).
+
+
+def _floats(value: object, n: int) -> tuple[float, ...]:
+    """``value`` as n Python floats (an n-vector in any array-like shape numpy reshapes to (n,))."""
+    if type(value) is np.ndarray and value.shape == (n,):
+        return tuple(map(float, value.tolist()))
+    if type(value) in (tuple, list) and len(value) == n:  # type: ignore[arg-type]
+        try:
+            return tuple(map(float, value))  # type: ignore[call-overload]
+        except TypeError:
+            pass
+    return tuple(map(float, np.asarray(value, dtype=float).reshape(n).tolist()))
+
+
+def _qmul(a: Quat, b: Quat) -> Quat:
     ax, ay, az, aw = a
     bx, by, bz, bw = b
-    return np.array(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ]
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
     )
+
+
+def _qnorm(q: Quat) -> float:
+    x, y, z, w = q
+    return math.sqrt(x * x + y * y + z * z + w * w)
+
+
+def _qunit(q: Quat) -> Quat:
+    n = _qnorm(q)
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def _qrot(q: Quat) -> Rot:
+    """Rotation matrix (row-major) of a quaternion, normalised on the way as ``quat_to_matrix``."""
+    x, y, z, w = _qunit(q)
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    )
+
+
+def _yaw(q: Quat) -> float:
+    x, y, z, w = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+# -- the numpy-facing functions (same results; for callers outside the tick) -------------
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a ⊗ b, (x, y, z, w) order."""
+    return np.array(_qmul(_floats(a, 4), _floats(b, 4)))  # type: ignore[arg-type]
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
@@ -64,14 +121,7 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix of a (normalised on the way) quaternion."""
-    x, y, z, w = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return np.array(_qrot(_floats(q, 4))).reshape(3, 3)  # type: ignore[arg-type]
 
 
 def quat_from_matrix(r: np.ndarray) -> np.ndarray:
@@ -114,59 +164,177 @@ def yaw_of(q: np.ndarray) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-@dataclass(frozen=True)
+def _readonly(values: tuple[float, ...], shape: tuple[int, ...] | None = None) -> np.ndarray:
+    a = np.array(values)
+    if shape is not None:
+        a = a.reshape(shape)
+    a.flags.writeable = False
+    return a
+
+
 class Pose:
-    """Rigid transform T_a_b: position of b's origin in a, and b's orientation in a."""
+    """Rigid transform T_a_b: position of b's origin in a, and b's orientation in a.
 
-    position: np.ndarray
-    quaternion: np.ndarray
+    Immutable. The constructor validates (finite position, non-zero quaternion, which it
+    normalises); poses made from poses (``*``, ``inverse``) are valid by construction and
+    skip that. ``position``, ``quaternion`` and ``rotation`` are read-only numpy arrays built
+    on first use; ``xyz``, ``xyzw`` and ``rotate`` give the same as floats, which is what
+    the control tick uses.
+    """
 
-    def __post_init__(self) -> None:
-        p = np.asarray(self.position, dtype=float).reshape(3)
-        q = np.asarray(self.quaternion, dtype=float).reshape(4)
-        n = float(np.linalg.norm(q))
-        if not math.isfinite(n) or n < 1e-9 or not np.all(np.isfinite(p)):
-            raise ValueError(f"Pose needs a finite position and a non-zero quaternion, got {p}, {q}")
-        object.__setattr__(self, "position", p)
-        object.__setattr__(self, "quaternion", q / n)
+    __slots__ = ("_p", "_q", "_r", "_inv", "_pa", "_qa", "_ra")
+
+    _p: Vec3
+    _q: Quat
+    _r: Rot | None
+    _inv: Pose | None
+    _pa: np.ndarray | None
+    _qa: np.ndarray | None
+    _ra: np.ndarray | None
+
+    def __init__(self, position: np.ndarray | Sequence[float], quaternion: np.ndarray | Sequence[float]) -> None:
+        p = _floats(position, 3)
+        q = _floats(quaternion, 4)
+        n = _qnorm(q)  # type: ignore[arg-type]
+        if not math.isfinite(n) or n < 1e-9 or not all(math.isfinite(v) for v in p):
+            raise ValueError(f"Pose needs a finite position and a non-zero quaternion, got {np.array(p)}, {np.array(q)}")
+        _init(self, p, (q[0] / n, q[1] / n, q[2] / n, q[3] / n))  # type: ignore[arg-type]
+
+    @staticmethod
+    def _of(p: Vec3, q: Quat) -> Pose:
+        """A pose from floats known to be finite, with q normalised here (no validation)."""
+        pose = object.__new__(Pose)
+        n = _qnorm(q)
+        _init(pose, p, (q[0] / n, q[1] / n, q[2] / n, q[3] / n))
+        return pose
 
     @staticmethod
     def identity() -> Pose:
-        return Pose(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+        return Pose._of((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
 
     @staticmethod
     def from_xy_yaw(x: float, y: float, yaw: float, z: float = 0.0) -> Pose:
-        return Pose(np.array([x, y, z]), quat_from_yaw(yaw))
+        return Pose((x, y, z), (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)))
 
     @staticmethod
     def from_matrix(position: np.ndarray, rotation: np.ndarray) -> Pose:
         return Pose(np.asarray(position, dtype=float), quat_from_matrix(rotation))
 
+    # -- values ------------------------------------------------------------------------
+    @property
+    def xyz(self) -> Vec3:
+        return self._p
+
+    @property
+    def xyzw(self) -> Quat:
+        return self._q
+
+    @property
+    def position(self) -> np.ndarray:
+        a = self._pa
+        if a is None:
+            a = _readonly(self._p)
+            object.__setattr__(self, "_pa", a)
+        return a
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        a = self._qa
+        if a is None:
+            a = _readonly(self._q)
+            object.__setattr__(self, "_qa", a)
+        return a
+
+    @property
+    def rotation_rows(self) -> Rot:
+        """The rotation matrix, row-major, as nine floats (computed once per pose)."""
+        r = self._r
+        if r is None:
+            r = _qrot(self._q)
+            object.__setattr__(self, "_r", r)
+        return r
+
     @property
     def rotation(self) -> np.ndarray:
-        return quat_to_matrix(self.quaternion)
+        a = self._ra
+        if a is None:
+            a = _readonly(self.rotation_rows, (3, 3))
+            object.__setattr__(self, "_ra", a)
+        return a
 
     @property
     def yaw(self) -> float:
-        return yaw_of(self.quaternion)
+        return _yaw(self._q)
+
+    # -- algebra -----------------------------------------------------------------------
+    def rotate(self, x: float, y: float, z: float) -> Vec3:
+        """R v: a vector given in frame b, in frame a (no translation)."""
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = self.rotation_rows
+        return (r0 * x + r1 * y + r2 * z, r3 * x + r4 * y + r5 * z, r6 * x + r7 * y + r8 * z)
+
+    def unrotate(self, x: float, y: float, z: float) -> Vec3:
+        """R^T v: a vector given in frame a, in frame b."""
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = self.rotation_rows
+        return (r0 * x + r3 * y + r6 * z, r1 * x + r4 * y + r7 * z, r2 * x + r5 * y + r8 * z)
+
+    def apply(self, x: float, y: float, z: float) -> Vec3:
+        """A point given in frame b, expressed in frame a, as floats."""
+        px, py, pz = self._p
+        rx, ry, rz = self.rotate(x, y, z)
+        return (px + rx, py + ry, pz + rz)
 
     def __mul__(self, other: Pose) -> Pose:
         """Compose: (T_a_b * T_b_c) = T_a_c."""
-        return Pose(
-            self.position + self.rotation @ other.position,
-            quat_mul(self.quaternion, other.quaternion),
-        )
+        return Pose._of(self.apply(*other._p), _qmul(self._q, other._q))
 
     def inverse(self) -> Pose:
-        r_t = self.rotation.T
-        return Pose(-r_t @ self.position, quat_conj(self.quaternion))
+        inv = self._inv
+        if inv is None:
+            px, py, pz = self._p
+            rx, ry, rz = self.unrotate(px, py, pz)
+            x, y, z, w = self._q
+            inv = Pose._of((-rx, -ry, -rz), (-x, -y, -z, w))
+            object.__setattr__(self, "_inv", inv)
+        return inv
 
     def transform_point(self, p: np.ndarray) -> np.ndarray:
         """A point given in frame b, expressed in frame a."""
-        return self.position + self.rotation @ np.asarray(p, dtype=float)
+        return np.array(self.apply(*_floats(p, 3)))
+
+    # -- an immutable value ------------------------------------------------------------
+    def __setattr__(self, name: str, value: object) -> None:
+        raise FrozenInstanceError(f"cannot assign to field {name!r}")
+
+    def __delattr__(self, name: str) -> None:
+        raise FrozenInstanceError(f"cannot delete field {name!r}")
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Pose):
+            return NotImplemented
+        return self._p == other._p and self._q == other._q
+
+    def __hash__(self) -> int:
+        return hash((self._p, self._q))
+
+    def __repr__(self) -> str:
+        return f"Pose(position={self.position!r}, quaternion={self.quaternion!r})"
+
+    def __reduce__(self) -> tuple[type[Pose], tuple[Vec3, Quat]]:
+        return Pose, (self._p, self._q)
 
 
-@dataclass(frozen=True)
+def _init(pose: Pose, p: Vec3, q: Quat) -> None:
+    setter = object.__setattr__
+    setter(pose, "_p", p)
+    setter(pose, "_q", q)
+    setter(pose, "_r", None)
+    setter(pose, "_inv", None)
+    setter(pose, "_pa", None)
+    setter(pose, "_qa", None)
+    setter(pose, "_ra", None)
+
+
+@dataclass(frozen=True, slots=True)
 class Twist2D:
     """Planar base twist in the mobile-base frame mb: v_x, v_y (m/s), omega (rad/s)."""
 
@@ -208,13 +376,21 @@ def reference_point_in_base(
     moves the CMO centre by the lever arm (that is what makes the two reference points
     behave differently).
     """
+    return np.array(reference_point_xyz(base, end_effector, reference_point, ee_to_cmo_centre))
+
+
+def reference_point_xyz(base: Pose, end_effector: Pose, reference_point: ReferencePoint,
+                        ee_to_cmo_centre: Pose) -> Vec3:
+    """``reference_point_in_base`` as three floats (the control tick's form)."""
     if reference_point is ReferencePoint.CMO_CENTRE:
-        point_w = end_effector.transform_point(ee_to_cmo_centre.position)
+        wx, wy, wz = end_effector.apply(*ee_to_cmo_centre.xyz)
     else:
-        point_w = end_effector.position
-    return base.rotation.T @ (point_w - base.position)
+        wx, wy, wz = end_effector.xyz
+    bx, by, bz = base.xyz
+    return base.unrotate(wx - bx, wy - by, wz - bz)
 
 
 def relative_yaw(base: Pose, end_effector: Pose) -> float:
     """Heading of the end effector in the mobile-base frame (for the optional yaw gain)."""
-    return yaw_of(quat_mul(quat_conj(base.quaternion), end_effector.quaternion))
+    x, y, z, w = base.xyzw
+    return _yaw(_qmul((-x, -y, -z, w), end_effector.xyzw))
