@@ -1,6 +1,6 @@
 """Control loop timing and CAN bus load on the simulated robot, and the unpaced simulation's speed.
 
-Run: .venv/bin/python bench/control.py [--seconds 30] [--rates 200 500] [--repeats 3]
+Run: .venv/bin/python bench/control.py [--seconds 30] [--loaded-seconds 60] [--rates 200 500] [--repeats 3] [--json FILE]
 
 Paced runs (real clock, the command port bound on 127.0.0.1 and a server process heartbeating at 20 Hz,
 the scripted operator arming and running tasks so the base moves): per tick, the start-to-start
@@ -16,6 +16,7 @@ controllers and plant with no drivers or wire protocols) measured in the same ru
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import sys
 import subprocess
@@ -29,7 +30,7 @@ import numpy as np  # noqa: E402
 from gateway.command_port import CommandPort, PortConfig  # noqa: E402
 from gateway.config import Condition, DeadbandShape, ReferencePoint  # noqa: E402
 from gateway.drivers.config import load_hardware_config  # noqa: E402
-from gateway.loop import GatewayLoop, LoopConfig, RealClock, SimClock, run  # noqa: E402
+from gateway.loop import GatewayLoop, LoopConfig, Pacer, Pacing, RealClock, SimClock, run  # noqa: E402
 from gateway.sim.backend import build_sim  # noqa: E402
 from gateway.sim.episode import CoSimulation  # noqa: E402
 from gateway.sim.operator import OperatorPlan, SimOperator, parse_tasks  # noqa: E402
@@ -67,22 +68,37 @@ def heartbeater(port: int) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", HEARTBEATER, str(port)], cwd=Path(__file__).resolve().parents[1])
 
 
-def paced(rate: float, seconds: float) -> dict:
+HOG = "while True: pass"
+
+
+def hogs(n: int) -> list[subprocess.Popen]:
+    """CPU-bound competitors (the other software of a robot PC): one busy process each."""
+    return [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(n)]
+
+
+def paced(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = Pacing()) -> dict:
     clock = RealClock()
     cfg = LoopConfig(rate_hz=rate, swerve=HW.swerve)
     port = CommandPort(PortConfig(command_port=0, state_port=0), clock_ns=clock.now_ns)
-    port.start()
     holder = {}
     devices, wiring, world = build_sim(HW, cfg, clock, goal_source=lambda t: holder["op"].goal(t), capture_can=True)
     loop = GatewayLoop(devices, wiring, cfg, port=port)
+    pacer = Pacer(clock, round(1e9 / rate), port=port, pacing=pacing)
+    for dev in devices.all():
+        dev.wait_hook = pacer.wait
+    world.wait = pacer.wait
     op = SimOperator(loop, world, OperatorPlan(condition=CONDITION, tasks=TASKS, pause_s=1.0))
     holder["op"] = op
     world.on_step.append(op)
     starts, compute = [], []
+    trips: list[str] = []
 
     def listener(r) -> None:
         starts.append(r.t_ns)
         compute.append(r.compute_ns)
+        for t in r.decision.transitions:
+            if t.target.value == "ESTOP" and t.source.value != "ESTOP":
+                trips.append("; ".join(t.reasons))
 
     def count_frames(_now: int) -> None:
         world.capture.drain()
@@ -90,12 +106,14 @@ def paced(rate: float, seconds: float) -> dict:
     loop.listeners.append(listener)
     world.on_step.append(count_frames)
     hb = heartbeater(port.command_port)
+    load = hogs(competitors)
     try:
         loop.connect()
-        stats = run(loop, clock, world=world, duration_s=seconds)
+        stats = run(loop, clock, world=world, duration_s=seconds, pacer=pacer, pacing=pacing)
     finally:
-        hb.kill()
-        hb.wait()
+        for proc in (hb, *load):
+            proc.kill()
+            proc.wait()
         loop.close()
         world.close()
         port.close()
@@ -107,25 +125,35 @@ def paced(rate: float, seconds: float) -> dict:
         "rate": rate, "ticks": stats.ticks, "overruns": stats.overruns, "periods": periods,
         "jitter": np.abs(periods - period_ms), "compute_us": np.asarray(compute) / 1e3,
         "frames_per_s": world.capture.frames_total / elapsed, "bits_per_s": world.capture.bits_total / elapsed,
-        "tasks_done": len(op.results), "late_ms_final": float(lateness[-1]),
-        "running": op.loop.supervisor.state.value,
+        "tasks_done": len(op.results), "late_ms_final": float(lateness[-1]), "trips": trips,
+        "gc": (stats.gc_collections, stats.gc_skipped), "running": op.loop.supervisor.state.value,
     }
 
 
-def bare(rate: float, seconds: float) -> np.ndarray:
-    """The scheduling floor: the same pacing with an empty tick."""
-    period = int(1e9 / rate)
-    t = time.monotonic_ns()
-    nxt, end, starts = t, t + int(seconds * 1e9), []
-    while True:
-        now = time.monotonic_ns()
-        if now >= end:
-            break
-        starts.append(now)
-        nxt += period
-        while (remaining := (nxt - time.monotonic_ns()) / 1e9) > 0:
-            time.sleep(remaining)
-    return np.abs(np.diff(np.asarray(starts)) / 1e6 - 1000.0 / rate)
+class _Idle:
+    """An empty loop for the baseline: the same runner and Pacer, a tick that does nothing."""
+
+    def __init__(self, rate: float) -> None:
+        self.config = LoopConfig(rate_hz=rate, swerve=HW.swerve)
+        self.port = None
+        self.starts: list[int] = []
+        self._clock = time.monotonic_ns
+
+    def tick(self, now_ns: int, dt: float) -> None:
+        self.starts.append(now_ns)
+
+
+def bare(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = Pacing()) -> np.ndarray:
+    """The scheduling floor: the same deadline pacing (sleep in the poller, then spin) around an empty tick."""
+    idle = _Idle(rate)
+    load = hogs(competitors)
+    try:
+        run(idle, RealClock(), duration_s=seconds, pacing=pacing)  # type: ignore[arg-type]
+    finally:
+        for proc in load:
+            proc.kill()
+            proc.wait()
+    return np.abs(np.diff(np.asarray(idle.starts)) / 1e6 - 1000.0 / rate)
 
 
 def unpaced(sim_seconds: float, seed: int) -> tuple[float, float]:
@@ -161,37 +189,65 @@ def ideal(sim_seconds: float, seed: int) -> tuple[float, float]:
 
 
 def fmt(label: str, values, unit: str) -> str:
-    return (f"  {label:32s} p50 {pct(values, 50):8.3f}  p99 {pct(values, 99):8.3f}  max {np.max(values):8.3f} {unit}"
+    return (f"  {label:34s} p50 {pct(values, 50):8.3f}  p99 {pct(values, 99):8.3f}  max {np.max(values):8.3f} {unit}"
             f"  (n={len(values)})")
+
+
+def report_paced(r: dict, floor: np.ndarray, label: str) -> float:
+    rate = r["rate"]
+    print(f"\n{label}: {r['ticks']} ticks, {r['overruns']} overruns, {r['tasks_done']} tasks completed, "
+          f"supervisor {r['running']}, {len(r['trips'])} trips{': ' + ' | '.join(r['trips'][:3]) if r['trips'] else ''}")
+    print(fmt("period (ms)", r["periods"], "ms"))
+    print(fmt("|period - nominal| (ms)", r["jitter"], "ms"))
+    print(fmt("baseline: bare loop |jitter| (ms)", floor, "ms"))
+    print(fmt("compute per tick (us)", r["compute_us"], "us"))
+    ratio = pct(r["jitter"], 99) / max(pct(floor, 99), 1e-6)
+    print(f"  jitter p99 ratio to the bare loop: {ratio:.2f}x; compute p50 is "
+          f"{pct(r['compute_us'], 50) / (1e6 / rate):.1%} of the period; "
+          f"gc in the slack {r['gc'][0]}, skipped {r['gc'][1]}")
+    bitrate = HW.odrive.bitrate
+    print(f"  CAN {r['frames_per_s']:.0f} frames/s, {r['bits_per_s'] / 1000:.1f} kbit/s: "
+          f"{r['bits_per_s'] / bitrate:.1%} of {bitrate / 1000:g} kbit/s, "
+          f"{r['bits_per_s'] / 250_000:.1%} of 250 kbit/s")
+    return ratio
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="paced run length per rate")
+    ap.add_argument("--loaded-seconds", type=float, default=60.0, help="the 200 Hz run beside two CPU-bound processes")
     ap.add_argument("--rates", type=float, nargs="+", default=[200.0, 500.0])
     ap.add_argument("--repeats", type=int, default=3, help="unpaced repetitions")
     ap.add_argument("--sim-seconds", type=float, default=20.0, help="simulated seconds per unpaced repetition")
+    ap.add_argument("--spin-margin", type=float, default=Pacing().spin_margin_s * 1e3, help="ms spun before each deadline")
+    ap.add_argument("--json", type=Path, help="write the headline figures to this file")
     args = ap.parse_args()
+    pacing = Pacing(spin_margin_s=args.spin_margin / 1e3)
     bitrate = HW.odrive.bitrate
+    figures: dict[str, float] = {"can_bus_load_predicted": HW.odrive.bus_load()}
     print(f"CAN: {len(HW.odrive.axes)} axes, {HW.odrive.command_rate_hz:g} Hz setpoints, encoder every "
           f"{HW.odrive.encoder_rate_ms} ms, heartbeat every {HW.odrive.heartbeat_rate_ms} ms; configured "
           f"{bitrate / 1000:g} kbit/s, predicted load {HW.odrive.bus_load():.1%} (worst-case stuffing), "
-          f"{HW.odrive.bus_load() * bitrate / 250_000:.1%} at 250 kbit/s")
+          f"{HW.odrive.bus_load() * bitrate / 250_000:.1%} at 250 kbit/s; spin margin {args.spin_margin:g} ms")
     for rate in args.rates:
-        floor = bare(rate, min(10.0, args.seconds))
-        r = paced(rate, args.seconds)
-        print(f"\npaced {rate:g} Hz, {args.seconds:g} s: {r['ticks']} ticks, {r['overruns']} overruns, "
-              f"{r['tasks_done']} tasks completed, supervisor {r['running']}")
-        print(fmt("period (ms)", r["periods"], "ms"))
-        print(fmt("|period - nominal| (ms)", r["jitter"], "ms"))
-        print(fmt("baseline: bare loop |jitter| (ms)", floor, "ms"))
-        print(fmt("compute per tick (us)", r["compute_us"], "us"))
-        ratio = pct(r["jitter"], 99) / max(pct(floor, 99), 1e-6)
-        print(f"  jitter p99 ratio to the bare loop: {ratio:.2f}x; compute p50 is "
-              f"{pct(r['compute_us'], 50) / (1e6 / rate):.1%} of the period")
-        print(f"  CAN {r['frames_per_s']:.0f} frames/s, {r['bits_per_s'] / 1000:.1f} kbit/s: "
-              f"{r['bits_per_s'] / bitrate:.1%} of {bitrate / 1000:g} kbit/s, "
-              f"{r['bits_per_s'] / 250_000:.1%} of 250 kbit/s")
+        floor = bare(rate, min(10.0, args.seconds), pacing=pacing)
+        r = paced(rate, args.seconds, pacing=pacing)
+        ratio = report_paced(r, floor, f"paced {rate:g} Hz, {args.seconds:g} s")
+        key = f"{rate:g}hz"
+        figures[f"jitter_p99_ratio_{key}"] = ratio
+        figures[f"period_err_p99_ms_{key}"] = pct(r["jitter"], 99)
+        figures[f"bare_period_err_p99_ms_{key}"] = pct(floor, 99)
+        figures[f"compute_p50_frac_{key}"] = pct(r["compute_us"], 50) / (1e6 / rate)
+        figures[f"compute_p50_us_{key}"] = pct(r["compute_us"], 50)
+        figures[f"overruns_{key}"] = r["overruns"]
+        figures[f"can_bus_load_{key}"] = r["bits_per_s"] / bitrate
+    floor = bare(200.0, min(10.0, args.loaded_seconds), competitors=2, pacing=pacing)
+    r = paced(200.0, args.loaded_seconds, competitors=2, pacing=pacing)
+    ratio = report_paced(r, floor, f"paced 200 Hz beside 2 CPU-bound processes, {args.loaded_seconds:g} s")
+    figures["loaded_jitter_p99_ratio_200hz"] = ratio
+    figures["loaded_period_err_p99_ms_200hz"] = pct(r["jitter"], 99)
+    figures["loaded_bare_period_err_p99_ms_200hz"] = pct(floor, 99)
+    figures["loaded_watchdog_trips"] = len(r["trips"])
     speeds = [unpaced(args.sim_seconds, seed) for seed in range(args.repeats)]
     ideals = [ideal(args.sim_seconds, seed) for seed in range(args.repeats)]
     wall = [s for s, _ in speeds]
@@ -203,6 +259,11 @@ def main() -> int:
     print(f"  baseline, ideal-driver co-simulation: median {statistics.median(iw):.2f}x real time "
           f"(min {min(iw):.2f}, max {max(iw):.2f})")
     print(f"  the real drivers and wire protocols cost {statistics.median(iw) / statistics.median(wall):.2f}x")
+    figures["unpaced_real_time_factor"] = statistics.median(wall)
+    figures["cosim_real_time_factor"] = statistics.median(iw)
+    if args.json is not None:
+        args.json.write_text(json.dumps({k: round(float(v), 6) for k, v in figures.items()}, indent=2) + "\n")
+        print(f"\nwrote {args.json}")
     return 0
 
 

@@ -1,9 +1,11 @@
 """`comanip gateway`: run the gateway, on the simulated robot (``--sim``) or the real one.
 
-Paced (default): real time, the command port and state stream bound (loopback unless
-``--bind``), the simulated participant walking to the goal the experiment server streams
-(``--goal-from``). Prints one line with the bound ports, then runs until SIGINT/SIGTERM or
-``--duration``; on exit the base is told zero and every device is closed.
+Paced (default): real time (or ``--speed N`` times faster with ``--sim``: every rate, wait,
+deadman and watchdog on one simulated clock shared with the server and headset simulator), the
+command port and state stream bound (loopback unless ``--bind``), the simulated participant
+walking to the goal the experiment server streams (``--goal-from``). Prints one line with the
+bound ports, then runs until SIGINT/SIGTERM or ``--duration``; on exit the base is told zero and
+every device is closed.
 
 Unpaced (``--sim --unpaced``): a simulated clock, as fast as the CPU allows, no sockets: a
 scripted operator (gateway/sim/operator.py) sets the condition, zeroes, settles and freezes
@@ -25,10 +27,11 @@ from gateway.command_port import CommandPort, PortConfig, PortError, server_keys
 from gateway.config import ConfigError
 from gateway.drivers.base import DriverError
 from gateway.drivers.config import DEFAULT_PATH, HardwareConfigError, load_hardware_config
-from gateway.loop import GatewayLoop, LoopConfig, RealClock, SimClock, TickResult
+from gateway.loop import GatewayLoop, LoopConfig, Pacer, Pacing, RealClock, SimClock, TickResult
 from gateway.loop import run as run_loop
 from gateway.supervisor import SupervisorLimits
 from protocols.links import GATEWAY_COMMAND_PORT, GATEWAY_STATE_PORT, HEADSET_STREAM_PORT, LOOPBACK
+from protocols.timebase import Timebase
 
 log = logging.getLogger("comanip.gateway")
 
@@ -36,6 +39,13 @@ log = logging.getLogger("comanip.gateway")
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim", action="store_true", help="run on the simulated robot (the shipped config's *_sim back ends)")
     parser.add_argument("--unpaced", action="store_true", help="with --sim: simulated clock, faster than real time, scripted operator, no sockets")
+    parser.add_argument("--speed", type=float, default=1.0,
+                        help="with --sim: run N times faster than real time on one simulated clock (1 = real time); "
+                             "the server and headset simulator must be given the same --speed")
+    parser.add_argument("--spin-margin", type=float, default=Pacing().spin_margin_s * 1e3,
+                        help="ms of each tick's slack spent spinning before the deadline (default %(default)g)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="ask for SCHED_FIFO and locked memory (a refusal is a warning); docs/gateway.md")
     parser.add_argument("--rate", type=float, default=200.0, help="control loop rate, Hz (default 200; docs/gateway.md says why)")
     parser.add_argument("--config", type=Path, default=DEFAULT_PATH, help="hardware configuration (default gateway/robot.yaml)")
     parser.add_argument("--limits", type=Path, help="YAML mapping of supervisor limits (SupervisorLimits fields) overriding the defaults")
@@ -107,6 +117,16 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.unpaced and not args.sim:
         return _fail("--unpaced needs --sim (real hardware runs in real time)")
+    if args.speed != 1.0 and not args.sim:
+        return _fail("--speed needs --sim (real hardware runs in real time)")
+    if args.speed != 1.0 and args.unpaced:
+        return _fail("--speed and --unpaced exclude each other (unpaced runs as fast as the CPU allows)")
+    try:
+        timebase = Timebase(args.speed)
+        pacing = Pacing(spin_margin_s=args.spin_margin / 1e3)
+    except (ValueError, ConfigError) as exc:
+        return _fail(str(exc))
+    args.timebase, args.pacing = timebase, pacing
     try:
         hw = load_hardware_config(args.config)
         limits = _limits(args.limits)
@@ -143,7 +163,7 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
                               curve=args.curve, server_keys=keys)
     except PortError as exc:
         return _fail(str(exc))
-    clock = RealClock()
+    clock = RealClock(args.timebase)
     try:
         port = CommandPort(port_cfg, clock_ns=clock.now_ns)
     except PortError as exc:
@@ -167,6 +187,11 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
         port.close()
         return _fail(str(exc))
     loop = GatewayLoop(devices, wiring, cfg, port=port)
+    pacer = Pacer(clock, round(1e9 / cfg.rate_hz), port=port, pacing=args.pacing)
+    for dev in devices.all():  # a driver's wait serves the sockets instead of blocking the one thread
+        dev.wait_hook = pacer.wait
+    if world is not None:
+        world.wait = pacer.wait
     trace = TraceWriter(args.trace, world.capture if world is not None else None) if args.trace else None
     if trace is not None:
         loop.listeners.append(trace)
@@ -177,14 +202,21 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    port.start()
     try:
+        if args.realtime:
+            from gateway.realtime import request_realtime
+
+            granted = request_realtime()
+            (log.info if granted.fifo and granted.mlock else log.warning)("%s", granted.line())
         faults = loop.connect()
+        speed = f" speed {clock.speed:g}x" if clock.speed != 1.0 else ""
         print(f"gateway: command tcp://{args.bind}:{port.command_port} state tcp://{args.bind}:{port.state_port} "
-              f"rate {cfg.rate_hz:g} Hz {'sim' if args.sim else 'robot'}{' CURVE' if port.curve else ''}"
+              f"rate {cfg.rate_hz:g} Hz {'sim' if args.sim else 'robot'}{speed}{' CURVE' if port.curve else ''}"
               f"{' (connect faults: ' + '; '.join(faults) + ')' if faults else ''}", flush=True)
-        stats = run_loop(loop, clock, world=world, duration_s=args.duration, should_stop=lambda: stop["now"])
-        log.info("stopped after %d ticks (%d overruns)", stats.ticks, stats.overruns)
+        stats = run_loop(loop, clock, world=world, duration_s=args.duration, should_stop=lambda: stop["now"],
+                         pacer=pacer, pacing=args.pacing)
+        log.info("stopped after %d ticks (%d overruns; %d collections in the slack, %d skipped)",
+                 stats.ticks, stats.overruns, stats.gc_collections, stats.gc_skipped)
     finally:
         loop.close()
         if trace is not None:

@@ -4,8 +4,13 @@ Only one peer commands the robot: the experiment server that said ``hello`` with
 ``experiment_server`` (and, off loopback, whose CURVE key is in the allow-list). Its
 ``heartbeat`` messages are the deadman signal; nobody else's count. The port never
 blocks the loop and never decides anything about safety: it reports when the commanding
-server was last heard (``last_heartbeat_ns``) and hands the loop each ``gateway_command``
-to be judged by the supervisor and acked.
+server was last heard (``last_heartbeat_ns``), whether the server says its session loop is
+stalled (``server_stalled``), why its link is gone (``server_gone``), and hands the loop each
+``gateway_command`` to be judged by the supervisor and acked.
+
+The port has no thread: the control loop calls ``service(timeout)`` in the slack of every
+tick (its wait for the next deadline is this poll) and from inside a driver's blocking wait,
+so one thread touches the sockets and nothing competes with the loop for the interpreter.
 
 Wire rules (protocols/transport.py): DEALER -> ROUTER single frames ``[envelope JSON]``;
 PUB multipart ``[topic = type, envelope JSON]``. Replies: ``hello`` -> ``welcome``,
@@ -18,7 +23,6 @@ so a server may retry a command whose ack it lost.
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -44,12 +48,16 @@ from protocols.transport import (
     start_authenticator,
 )
 
-__all__ = ["CommandPort", "CommandRequest", "PortConfig", "PortError", "HEARTBEAT_INTERVAL_MS"]
+__all__ = ["CommandPort", "CommandRequest", "PortConfig", "PortError", "HEARTBEAT_INTERVAL_MS", "SERVER_LOOP_STALLED"]
 
 log = logging.getLogger("comanip.gateway.port")
 
 HEARTBEAT_INTERVAL_MS = 50
 """Asked of the server in `welcome`: four heartbeats per 200 ms deadman timeout."""
+
+SERVER_LOOP_STALLED = "loop_stalled"
+"""The heartbeat status of a server whose I/O thread is alive but whose session loop has not
+turned for longer than its stated bound (1 s): a fault of its own (``server_stalled``)."""
 
 ZAP_DOMAIN = "comanip-gateway"
 _EXPECTED = frozenset({"hello", "heartbeat", "clock_ping", "gateway_command", "goodbye"})
@@ -103,14 +111,13 @@ class _Peer:
 
 
 class CommandPort:
-    """Bind both sockets; the loop takes commands, acks them and publishes state.
+    """Bind both sockets; the loop services them, takes commands, acks them and publishes state.
 
-    Paced, ``start()`` runs the command socket on its own I/O thread, so a heartbeat is
-    stamped when it arrives and a clock ping is answered at once even while the loop is
-    busy (an ODrive ``enable()`` waits up to half a second for its axes): the deadman then
-    judges the server on its real silence, not on how long the loop was away. Unpaced (a
-    simulated clock), the owner calls ``service()`` itself between ticks. Either way the
-    ROUTER is touched by one thread only; acks from the loop reach it over an inproc pair.
+    Everything runs on the loop's thread: ``service()`` reads what has arrived (a heartbeat is
+    stamped when it is read, a clock ping answered at once), and the loop calls it while it waits
+    for its next deadline and while a driver waits (an ODrive ``enable()`` waits up to half a
+    second for its axes), so the deadman judges the server on its real silence, not on how long
+    the loop was busy. ``sockets`` are the poll items, for a poller that also watches devices.
     """
 
     def __init__(self, config: PortConfig, *, clock_ns: Callable[[], int] = time.monotonic_ns,
@@ -139,13 +146,10 @@ class CommandPort:
         self._inbox = Inbox("gateway.commands", expected=_EXPECTED, logger=logger)
         self._out = Encoder(clock_ns)  # replies on the command link (its own sequence)
         self._out_state = Encoder(clock_ns)  # the state stream (its own sequence)
-        self._lock = threading.Lock()
-        self._thread: threading.Thread | None = None
-        self._stopping = threading.Event()
-        self._ack_tx: zmq.Socket | None = None
-        self._ack_rx: zmq.Socket | None = None
         self._owner: _Peer | None = None
         self.last_heartbeat_ns: int | None = None
+        self.server_stalled = False  # the commanding server's last heartbeat said its loop is stalled
+        self.server_gone = ""  # why the last commanding server's link is gone ("" while one is present or none ever was)
         self.heartbeats = 0
         self.ignored = 0  # messages from peers that do not command the robot
         self._pending: list[CommandRequest] = []
@@ -158,37 +162,21 @@ class CommandPort:
         return self._owner.client_id if self._owner else None
 
     @property
-    def threaded(self) -> bool:
-        return self._thread is not None
-
-    def start(self) -> None:
-        """Serve the command socket on an I/O thread (paced runs)."""
-        if self._thread is not None:
-            return
-        name = f"inproc://gateway-acks-{id(self):x}"
-        self._ack_rx = self._ctx.socket(zmq.PAIR)
-        self._ack_rx.bind(name)
-        self._ack_tx = self._ctx.socket(zmq.PAIR)
-        self._ack_tx.connect(name)
-        self._poller.register(self._ack_rx, zmq.POLLIN)
-        self._thread = threading.Thread(target=self._serve, name="gateway-command-port", daemon=True)
-        self._thread.start()
-
-    def _serve(self) -> None:
-        while not self._stopping.is_set():
-            self.service(0.05)
+    def sockets(self) -> tuple[zmq.Socket, ...]:
+        """What a poller must watch for this port (the ROUTER and its monitor)."""
+        return (self._router, self._monitor.socket)
 
     # -- reading ----------------------------------------------------------------------
     def service(self, timeout_s: float = 0.0) -> int:
         """Handle what has arrived, waiting up to `timeout_s` for the first message; returns count."""
+        if timeout_s > 0:
+            self._poller.poll(max(0, int(timeout_s * 1000)))
+        return self.handle_ready()
+
+    def handle_ready(self) -> int:
+        """Handle everything already waiting on both sockets, without blocking; returns the count."""
         handled = 0
-        events = dict(self._poller.poll(max(0, int(timeout_s * 1000))))
-        if self._monitor.socket in events:
-            self._link_events()
-        if self._ack_rx is not None:
-            while self._ack_rx.poll(0):
-                identity, data = self._ack_rx.recv_multipart()
-                self._send(identity, data)
+        self._link_events()
         while True:
             try:
                 frames = self._router.recv_multipart(zmq.NOBLOCK, copy=False)
@@ -202,8 +190,7 @@ class CommandPort:
             self._handle(frames[0].bytes, frames[1])
 
     def take_commands(self) -> list[CommandRequest]:
-        with self._lock:
-            out, self._pending = self._pending, []
+        out, self._pending = self._pending, []
         return out
 
     def _now(self) -> int:
@@ -227,22 +214,26 @@ class CommandPort:
         elif msg.type == "heartbeat":
             self.last_heartbeat_ns = now
             self.heartbeats += 1
+            stalled = msg.payload["status"] == SERVER_LOOP_STALLED
+            if stalled != self.server_stalled:
+                self._log.warning("gateway.commands: %s says its session loop %s", self._owner.client_id,
+                                  "is stalled" if stalled else "turns again")
+            self.server_stalled = stalled
         elif msg.type == "clock_ping":
             self._reply(identity, "clock_pong", {"ping_id": msg.payload["ping_id"], "t1_ns": msg.payload["t1_ns"],
                                                  "t2_ns": now, "t3_ns": self._now()})
         elif msg.type == "goodbye":
             self._log.info("gateway.commands: %s said goodbye (%s); deadman open", self._owner.client_id,
                            msg.payload["reason"])
-            self._drop_owner()
+            self._drop_owner(f"{self._owner.client_id} said goodbye ({msg.payload['reason'][:64]})")
         elif msg.type == "gateway_command":
             p = msg.payload
             self.last_heartbeat_ns = now  # any message from the server shows it is alive
-            with self._lock:
-                cached = self._acks.get((identity, p["command_id"]))
-                if cached is None:
-                    self._pending.append(CommandRequest(p["command_id"], p["command"], p["condition"], p["reason"],
-                                                        identity, now))
-            if cached is not None:
+            cached = self._acks.get((identity, p["command_id"]))
+            if cached is None:
+                self._pending.append(CommandRequest(p["command_id"], p["command"], p["condition"], p["reason"],
+                                                    identity, now))
+            else:
                 self._send(identity, cached)
 
     def _hello(self, identity: bytes, frame: zmq.Frame, msg: Message, now: int) -> None:
@@ -267,22 +258,25 @@ class CommandPort:
         if self._owner is None or self._owner.identity != identity:
             self._log.info("gateway.commands: %s (%s) now commands the robot%s", p["client_id"], p["software"],
                            " (CURVE)" if self.curve else "")
-            with self._lock:
-                self._acks.clear()
+            self._acks.clear()
+            self.server_stalled = False
         self._owner = _Peer(identity, p["client_id"], frame_fd(frame), version)
         self.last_heartbeat_ns = now
+        self.server_gone = ""
 
     def _link_events(self) -> None:
         for ev in self._monitor.read():
             if ev.kind == "disconnected" and self._owner is not None and ev.fd is not None and ev.fd == self._owner.fd:
                 self._log.warning("gateway.commands: link to %s closed; deadman open", self._owner.client_id)
-                self._drop_owner()
+                self._drop_owner(f"the link to {self._owner.client_id} closed")
             elif ev.kind.startswith("handshake_failed"):
                 self._log.warning("gateway.commands: handshake failed (%s) on %s", ev.kind, ev.endpoint)
 
-    def _drop_owner(self) -> None:
+    def _drop_owner(self, why: str) -> None:
         self._owner = None
         self.last_heartbeat_ns = None
+        self.server_stalled = False
+        self.server_gone = why
 
     # -- writing ----------------------------------------------------------------------
     def ack(self, request: CommandRequest, ok: bool, reason: str, supervisor: str) -> None:
@@ -290,14 +284,10 @@ class CommandPort:
         self.supervisor_state = supervisor
         data = self._encode("gateway_ack", {"command_id": request.command_id, "command": request.command[:32],
                                             "ok": ok, "reason": reason[:256], "supervisor": supervisor})
-        with self._lock:
-            self._acks[(request.peer, request.command_id)] = data
-            while len(self._acks) > _ACK_CACHE:
-                self._acks.popitem(last=False)
-        if self._ack_tx is not None:
-            self._ack_tx.send_multipart([request.peer, data])
-        else:
-            self._send(request.peer, data)
+        self._acks[(request.peer, request.command_id)] = data
+        while len(self._acks) > _ACK_CACHE:
+            self._acks.popitem(last=False)
+        self._send(request.peer, data)
 
     def publish(self, type_name: str, payload: dict[str, Any]) -> None:
         """One message on the state stream (never blocks: a slow subscriber loses old frames)."""
@@ -311,8 +301,7 @@ class CommandPort:
         self._send(identity, self._encode(type_name, payload))
 
     def _encode(self, type_name: str, payload: dict[str, Any]) -> bytes:
-        with self._lock:
-            return self._out.encode(type_name, payload)
+        return self._out.encode(type_name, payload)
 
     def _send(self, identity: bytes, data: bytes) -> None:
         problem = send_routed(self._router, identity, [data])
@@ -324,13 +313,6 @@ class CommandPort:
         return dict(self._inbox.rejected)
 
     def close(self) -> None:
-        if getattr(self, "_thread", None) is not None:
-            self._stopping.set()
-            self._thread.join(timeout=5.0)
-            self._thread = None
-        for pair in (getattr(self, "_ack_tx", None), getattr(self, "_ack_rx", None)):
-            if pair is not None:
-                pair.close(0)
         monitor = getattr(self, "_monitor", None)
         if monitor is not None:
             monitor.close()

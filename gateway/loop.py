@@ -26,13 +26,16 @@ limit setpoints to ``command_rate_hz`` whatever the loop rate (bench/control.py)
 
 from __future__ import annotations
 
+import gc
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+import zmq
 
 from gateway.command_port import CommandPort
 from gateway.config import (
@@ -82,8 +85,10 @@ from gateway.supervisor import (
     Verdict,
 )
 from protocols.poses import pose_in_frame
+from protocols.timebase import Timebase
 
-__all__ = ["Devices", "GatewayLoop", "LoopConfig", "MracMode", "TickResult", "Wiring", "condition_from_message"]
+__all__ = ["Devices", "GatewayLoop", "LoopConfig", "MracMode", "Pacer", "Pacing", "RealClock", "RunStats", "SimClock",
+           "TickResult", "Wiring", "condition_from_message", "run"]
 
 log = logging.getLogger("comanip.gateway.loop")
 
@@ -92,6 +97,7 @@ WATCHDOG_TIMER_EXPIRED = 0x800  # ODrive AxisError
 _COVERED_AXIS_FAULTS = frozenset({"heartbeat_lost", "axis_error", "watchdog", "not_closed_loop"})
 _CAN_FAULTS = frozenset({"bus_error", "bus_error_frame", "tx_failed", "bus_open_failed"})
 _STALE_FAULTS = frozenset({"stale", "not_seen", "tracker_lost", "link_lost"})
+SUMMARY_INTERVAL_S = 10.0  # while the base is held by a fault, one log line per this many clock seconds
 
 
 class MracMode:
@@ -186,12 +192,16 @@ class TickResult:
 
 class _Heartbeats(Protocol):
     last_heartbeat_ns: int | None
+    server_gone: str
+    server_stalled: bool
 
 
 class _LocalDeadman:
     """The deadman source when no command port runs (in-process operator of an unpaced sim)."""
 
     last_heartbeat_ns: int | None = None
+    server_gone = ""
+    server_stalled = False
 
 
 def condition_from_message(data: Mapping[str, Any]) -> tuple[str, Condition]:
@@ -249,6 +259,9 @@ class GatewayLoop:
         self._state_every = max(1, round(config.rate_hz / config.state_rate_hz))
         self._last_poses: dict[str, tuple[Pose, int]] = {}  # for the state message while a tracker is out
         self.listeners: list[Callable[[TickResult], None]] = []
+        self._logged_codes: tuple[str, ...] = ()
+        self._logged_state = State.DISARMED
+        self._held_since_ns = self._summary_ns = 0
 
     @property
     def period_s(self) -> float:
@@ -301,10 +314,7 @@ class GatewayLoop:
                 verdicts.append((req.command, verdict))
         candidate = self._control(est, dt)
         decision = self.supervisor.step(candidate, health, now_ns)
-        for t in decision.transitions:
-            level = logging.WARNING if t.target is State.ESTOP else logging.INFO
-            self._log.log(level, "supervisor %s -> %s on %s%s", t.source.value, t.target.value, t.event.value,
-                          (": " + "; ".join(t.reasons)) if t.reasons else "")
+        self._log_supervisor(decision, now_ns)
         setpoints = self._write(decision, est, dt)
         if self.port is not None:
             self.port.supervisor_state = decision.state.value
@@ -316,6 +326,28 @@ class GatewayLoop:
         for listener in self.listeners:
             listener(result)
         return result
+
+    def _log_supervisor(self, decision: Decision, now_ns: int) -> None:
+        """Log what changed, not every tick: a transition to another state, a change in the stop
+        reasons' codes, and while the base is held a summary every SUMMARY_INTERVAL_S."""
+        for t in decision.transitions:
+            if t.source is t.target:
+                continue  # e.g. ESTOP -> ESTOP on each tick's fault: the reasons below say it once
+            level = logging.WARNING if t.target is State.ESTOP else logging.INFO
+            self._log.log(level, "supervisor %s -> %s on %s%s", t.source.value, t.target.value, t.event.value,
+                          (": " + "; ".join(t.reasons)) if t.reasons else "")
+        codes = tuple(dict.fromkeys(r.split(":", 1)[0] for r in decision.stop_reasons))
+        state = decision.state
+        if codes != self._logged_codes or state is not self._logged_state:
+            if codes and codes != self._logged_codes and state is not State.DISARMED:
+                self._log.log(logging.WARNING if state is State.ESTOP else logging.INFO, "supervisor %s: %s",
+                              state.value, "; ".join(decision.stop_reasons[:4]))
+            self._logged_codes, self._logged_state, self._held_since_ns = codes, state, now_ns
+            self._summary_ns = now_ns
+        elif codes and state is not State.DISARMED and now_ns - self._summary_ns >= SUMMARY_INTERVAL_S * 1e9:
+            self._summary_ns = now_ns
+            self._log.info("supervisor %s for %.1f s: %s", state.value, (now_ns - self._held_since_ns) / 1e9,
+                           "; ".join(decision.stop_reasons[:4]))
 
     # -- 1. read -------------------------------------------------------------------------
     def _read(self) -> dict[str, Any]:
@@ -432,6 +464,8 @@ class GatewayLoop:
         speed = est.twist_measured.speed() if est.twist_measured is not None else None
         return Health(
             server_heartbeat_ns=self._deadman.last_heartbeat_ns,
+            server_gone=self._deadman.server_gone,
+            server_stalled=self._deadman.server_stalled,
             pose_stamps_ns=stamps,
             axes=tuple(axes_health),
             can_errors=tuple(can_errors),
@@ -636,33 +670,31 @@ class GatewayLoop:
 # -- clocks and the runner ------------------------------------------------------------------
 
 class RealClock:
-    """Monotonic time. Waiting for the next tick is the command port's socket wait."""
+    """The machine's monotonic clock through a Timebase: real time, or ``speed`` times faster.
+
+    At a speed above 1 every rate, timeout, deadman and watchdog of the gateway keeps its value
+    in simulated time (protocols/timebase.py), so each is that many times tighter on the wall.
+    """
 
     paced = True
 
-    def now_ns(self) -> int:
-        return time.monotonic_ns()
+    def __init__(self, timebase: Timebase | None = None) -> None:
+        self.timebase = timebase or Timebase(1.0)
+        self.speed = self.timebase.speed
+        self.now_ns = self.timebase.now_ns
 
-    __call__ = now_ns
-
-    def wait_until(self, t_ns: int, service: Callable[[float], object] | None) -> None:
-        while True:
-            remaining = (t_ns - time.monotonic_ns()) / 1e9
-            if remaining <= 0:
-                return
-            if service is not None:
-                service(remaining)
-            else:
-                time.sleep(remaining)
+    def __call__(self) -> int:
+        return self.now_ns()
 
     def sleep(self, seconds: float) -> None:
-        time.sleep(seconds)
+        self.timebase.sleep(seconds)
 
 
 class SimClock:
     """Simulated monotonic time: advances only when the runner (or a driver's wait) says so."""
 
     paced = False
+    speed = math.inf
 
     def __init__(self, start_ns: int = 1_000_000_000) -> None:
         self._t = int(start_ns)
@@ -672,10 +704,8 @@ class SimClock:
 
     __call__ = now_ns
 
-    def wait_until(self, t_ns: int, service: Callable[[float], object] | None) -> None:
+    def advance_to(self, t_ns: int) -> None:
         self._t = max(self._t, int(t_ns))
-        if service is not None:
-            service(0.0)
 
     def sleep(self, seconds: float) -> None:
         self._t += max(0, int(seconds * 1e9))
@@ -687,39 +717,178 @@ class World(Protocol):
     def step(self, now_ns: int) -> None: ...
 
 
+@dataclass(frozen=True)
+class Pacing:
+    """How a paced loop waits for its deadlines (wall-clock seconds; docs/gateway.md).
+
+    The slack of each tick is slept in the one poller (command port, devices) until
+    ``spin_margin_s`` before the deadline, then spun on the clock: the kernel's wake-up latency
+    lands in the spin, not in the tick. The margin is capped at a fifth of the wall period so a
+    sped-up loop does not spin away the CPU its simulated world and peers need.
+    """
+
+    spin_margin_s: float = 0.0005
+    gc_slack_s: float = 0.001  # collect the youngest generation only when this much wall time is left
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.spin_margin_s <= 0.01):
+            raise ConfigError(f"--spin-margin: expected 0..10 ms, got {self.spin_margin_s * 1e3:g} ms")
+
+
+class Pollable(Protocol):
+    """A device's socket for the loop's poller: ``fileno()`` to watch, ``pump()`` to read it."""
+
+    def fileno(self) -> int: ...
+    def pump(self) -> None: ...
+
+
+class Pacer:
+    """Waits on the loop's one thread, serving the command port and the devices meanwhile.
+
+    The loop's wait for its next deadline and every driver's blocking wait (``Driver.wait_hook``)
+    come here, so heartbeats are stamped when they arrive and clock pings are answered at once
+    while no other thread competes with the loop for the interpreter.
+    """
+
+    def __init__(self, clock: RealClock | SimClock, period_ns: int, *, port: CommandPort | None = None,
+                 pollables: tuple[Pollable, ...] = (), pacing: Pacing = Pacing()) -> None:
+        self._clock = clock
+        self._port = port
+        self.pacing = pacing
+        self._period_wall_s = period_ns / 1e9 / clock.speed
+        self.spin_margin_s = min(pacing.spin_margin_s, self._period_wall_s / 5)
+        self._poller = zmq.Poller()
+        self._port_sockets = frozenset(port.sockets) if port is not None else frozenset()
+        for sock in self._port_sockets:
+            self._poller.register(sock, zmq.POLLIN)
+        self._pumps: dict[int, Callable[[], None]] = {}
+        for p in pollables:
+            fd = p.fileno()
+            self._pumps[fd] = p.pump
+            self._poller.register(fd, zmq.POLLIN)
+
+    def wall_left_s(self, t_ns: int) -> float:
+        if not self._clock.paced:
+            return math.inf
+        return (t_ns - self._clock.now_ns()) / 1e9 / self._clock.speed
+
+    def wait(self, seconds: float) -> None:
+        """A driver's wait: `seconds` of clock time pass with the sockets served."""
+        self.wait_until(self._clock.now_ns() + int(seconds * 1e9), spin=False)
+
+    def wait_until(self, t_ns: int, *, spin: bool = True) -> None:
+        clock = self._clock
+        if not clock.paced:
+            clock.advance_to(t_ns)  # type: ignore[union-attr]
+            if self._port is not None:
+                self._port.handle_ready()
+            return
+        margin = self.spin_margin_s if spin else 0.0
+        while True:
+            left = self.wall_left_s(t_ns)
+            if left <= margin:
+                break
+            nap = left - margin
+            if nap >= 0.001:
+                self._dispatch(self._poller.poll(int(nap * 1000)))
+            else:  # below the poller's millisecond resolution
+                time.sleep(nap)
+                self._dispatch(self._poller.poll(0))
+        if spin:
+            now = clock.now_ns
+            while now() < t_ns:
+                pass
+
+    def _dispatch(self, events: list[tuple[Any, int]]) -> None:
+        port_ready = False
+        for item, _ in events:
+            if item in self._port_sockets:
+                port_ready = True
+            else:
+                pump = self._pumps.get(item)
+                if pump is not None:
+                    pump()
+        if port_ready and self._port is not None:
+            self._port.handle_ready()
+
+
 @dataclass
 class RunStats:
     ticks: int = 0
     overruns: int = 0  # ticks that started more than a period late (the schedule was reset)
+    gc_collections: int = 0  # young-generation collections run in the slack
+    gc_skipped: int = 0  # ticks whose slack was too short to collect in
+
+
+class _SlackCollector:
+    """Garbage collection only where it cannot pause a tick: automatic collection is off (and
+    everything alive at start-up frozen out of it), and the slack after a tick collects the
+    youngest generation, with an older one every so often, when enough wall time is left."""
+
+    def __init__(self, pacing: Pacing, stats: RunStats) -> None:
+        self._pacing = pacing
+        self._stats = stats
+        self._n = 0
+        self._was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+
+    def __call__(self, wall_left_s: float) -> None:
+        if wall_left_s < self._pacing.gc_slack_s:
+            self._stats.gc_skipped += 1
+            return
+        self._n += 1
+        generation = 2 if self._n % 10_000 == 0 else 1 if self._n % 100 == 0 else 0
+        gc.collect(generation)
+        self._stats.gc_collections += 1
+
+    def close(self) -> None:
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
 
 
 def run(loop: GatewayLoop, clock: RealClock | SimClock, *, world: World | None = None,
-        duration_s: float | None = None, should_stop: Callable[[], bool] = lambda: False) -> RunStats:
+        duration_s: float | None = None, should_stop: Callable[[], bool] = lambda: False,
+        pacing: Pacing = Pacing(), pollables: tuple[Pollable, ...] = (),
+        pacer: Pacer | None = None) -> RunStats:
     """Tick at the loop's rate until `duration_s` (clock time) or `should_stop()`.
 
-    dt handed to the tick is always the nominal period. The discrete controllers keep one
-    discretisation (MRAC's reference model is an exact discretisation, expensive to redo),
-    and after a late tick the caps err on the safe side: the supervisor's acceleration
-    cap and the steering rate limit then allow less change per second, never more.
-    A tick more than a period late resets the schedule instead of bunching ticks to catch up.
+    Each tick starts at an absolute deadline (start + k periods). After the tick the simulated
+    world, if any, is brought to the next deadline's time (so at the deadline the tick reads at
+    once), garbage is collected if the slack allows, and the rest of the slack is the Pacer's
+    wait. dt handed to the tick is always the nominal period. The discrete controllers keep one
+    discretisation (MRAC's reference model is an exact discretisation, expensive to redo), and
+    after a late tick the caps err on the safe side: the supervisor's acceleration cap and the
+    steering rate limit then allow less change per second, never more. A tick more than a period
+    late resets the schedule instead of bunching ticks to catch up.
     """
     period_ns = round(1e9 / loop.config.rate_hz)
     stats = RunStats()
-    service = loop.port.service if loop.port is not None and not loop.port.threaded else None
+    if pacer is None:
+        pacer = Pacer(clock, period_ns, port=loop.port, pollables=pollables, pacing=pacing)
+    collector = _SlackCollector(pacing, stats)
     next_ns = clock.now_ns()
     end_ns = None if duration_s is None else next_ns + int(duration_s * 1e9)
     dt = period_ns / 1e9
-    while not should_stop():
-        now = clock.now_ns()
-        if end_ns is not None and now >= end_ns:
-            break
-        if world is not None:
-            world.step(now)
-        loop.tick(now, dt)
-        stats.ticks += 1
-        next_ns += period_ns
-        if clock.now_ns() > next_ns + period_ns:
-            stats.overruns += 1
-            next_ns = clock.now_ns()
-        clock.wait_until(next_ns, service)
+    if world is not None:
+        world.step(next_ns)
+    try:
+        while not should_stop():
+            now = clock.now_ns()
+            if end_ns is not None and now >= end_ns:
+                break
+            loop.tick(now, dt)
+            stats.ticks += 1
+            next_ns += period_ns
+            if clock.now_ns() > next_ns + period_ns:
+                stats.overruns += 1
+                next_ns = clock.now_ns()
+            if world is not None:
+                world.step(next_ns)
+            collector(pacer.wall_left_s(next_ns))
+            pacer.wait_until(next_ns)
+    finally:
+        collector.close()
     return stats

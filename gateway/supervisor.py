@@ -121,6 +121,8 @@ class FaultCode(StrEnum):
     """Stable first word of every stop reason, for counting and for tests."""
 
     DEADMAN = "deadman"
+    SERVER_LOST = "server_lost"
+    SERVER_STALLED = "server_stalled"
     STALE_POSE = "stale_pose"
     STALE_FORCE = "stale_force"
     STALE_PRESSURE = "stale_pressure"
@@ -216,6 +218,8 @@ class Health:
     """
 
     server_heartbeat_ns: int | None = None
+    server_gone: str = ""  # why the commanding server's link is gone (closed, goodbye); "" = present or never seen
+    server_stalled: bool = False  # the server's heartbeats say its session loop has stopped turning
     pose_stamps_ns: Mapping[str, int | None] = field(default_factory=dict)  # required trackers
     axes: tuple[AxisHealth, ...] = ()
     can_errors: tuple[str, ...] = ()
@@ -288,10 +292,15 @@ def detect_faults(health: Health, limits: SupervisorLimits, now_ns: int, state: 
     """Every reason the base must not move right now (empty = healthy)."""
     faults: list[Fault] = []
     age = _age_s(now_ns, health.server_heartbeat_ns)
-    if age > limits.deadman_timeout_s:
-        detail = "no heartbeat from the experiment server (none yet, or its link closed)" if health.server_heartbeat_ns is None else \
+    if health.server_heartbeat_ns is None and health.server_gone:
+        faults.append(Fault(FaultCode.SERVER_LOST, health.server_gone))
+    elif age > limits.deadman_timeout_s:
+        detail = "no heartbeat from the experiment server yet" if health.server_heartbeat_ns is None else \
             f"no server heartbeat for {age:.3f} s (> {limits.deadman_timeout_s:.3f} s)"
         faults.append(Fault(FaultCode.DEADMAN, detail))
+    elif health.server_stalled:
+        faults.append(Fault(FaultCode.SERVER_STALLED, "the experiment server is alive but its session loop "
+                                                      "has not turned for over 1 s"))
     for name, stamp in sorted(health.pose_stamps_ns.items()):
         age = _age_s(now_ns, stamp)
         if age > limits.pose_timeout_s:

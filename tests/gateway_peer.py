@@ -5,7 +5,8 @@ It speaks the real protocol on real sockets: binds a PUB for the headset stream'
 as the experiment server would: hello, set_condition, zero, arm, heartbeats every
 50 ms, and a goal 1 m ahead of the CMO once the gateway runs. It prints ``moving`` when
 the gateway's state shows the base commanded to move. Then, on stdin: ``silence`` stops
-the heartbeats (the process and socket stay), ``close`` closes the command socket, and
+the heartbeats (the process and socket stay), ``stall`` keeps them coming but says the
+session loop is stalled (status ``loop_stalled``), ``close`` closes the command socket, and
 SIGKILL from the test is the crash case.
 """
 
@@ -45,12 +46,12 @@ def main() -> int:
                                      "min_version": 1, "max_version": 1, "software": "tests/gateway_peer.py"}))
     script = [("set_condition", CONDITION), ("zero", None), ("arm", None)]
     next_id, waiting = 0, None
-    heartbeats, goal, moving = True, None, False
+    heartbeats, goal, moving, status = True, None, False, "ok"
     next_hb = 0.0
     while True:
         now = time.monotonic()
         if heartbeats and dealer is not None and now >= next_hb:
-            dealer.send(enc.encode("heartbeat", {"client_id": "safety-peer", "status": "ok"}))
+            dealer.send(enc.encode("heartbeat", {"client_id": "safety-peer", "status": status}))
             next_hb = now + 0.05
         if dealer is not None and waiting is None and script:
             name, cond = script.pop(0)
@@ -85,6 +86,9 @@ def main() -> int:
             if word == "silence":
                 heartbeats = False
                 print("silent", flush=True)
+            elif word == "stall":
+                status = "loop_stalled"
+                print("stalled", flush=True)
             elif word == "close" and dealer is not None:
                 dealer.close(0)
                 dealer = None

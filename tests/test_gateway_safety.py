@@ -125,7 +125,7 @@ def _wheel_velocities(rows: list[dict]) -> list[tuple[int, int, float]]:
     return out
 
 
-def _assert_stopped_within_deadline(rows: list[dict]) -> None:
+def _assert_stopped_within_deadline(rows: list[dict], code: str) -> None:
     heard = [r["hb_ns"] for r in rows if r["hb_ns"] is not None]
     last_heartbeat = max(heard)
     timeout_ns = int(LIMITS.deadman_timeout_s * 1e9)
@@ -138,14 +138,32 @@ def _assert_stopped_within_deadline(rows: list[dict]) -> None:
     assert [v for t, _, v in frames if t > last_nonzero], "no zero command followed"
     assert all(v == 0.0 for t, _, v in frames if t > last_heartbeat + timeout_ns)
     first_late = next(r for r in rows if r["t_ns"] > last_heartbeat + timeout_ns)
-    assert first_late["state"] == "ESTOP" and any(x.startswith("deadman") for x in first_late["reasons"])
+    assert first_late["state"] == "ESTOP" and any(x.startswith(code) for x in first_late["reasons"]), first_late
     assert all(r["state"] == "ESTOP" for r in rows if r["t_ns"] >= first_late["t_ns"])  # latched
+    if code == "server_lost":  # a closed link stops at once, before the deadman's timeout could
+        first_stop = next(r for r in rows if r["t_ns"] > last_heartbeat and r["state"] == "ESTOP")
+        assert any(x.startswith("server_lost") for x in first_stop["reasons"]), first_stop
+        assert first_stop["t_ns"] < last_heartbeat + timeout_ns
 
 
-@pytest.mark.parametrize("action", ["kill", "silence", "close"])
-def test_losing_the_server_commands_the_base_to_zero_within_the_deadline(tmp_path, action):
+@pytest.mark.parametrize(("action", "code"), [("kill", "server_lost"), ("silence", "deadman"), ("close", "server_lost")])
+def test_losing_the_server_commands_the_base_to_zero_within_the_deadline(tmp_path, action, code):
+    """Killed or closed: the link's close stops the base at once (server_lost); silent: the deadman's 200 ms."""
     rows = _run_deadman(tmp_path, action)
-    _assert_stopped_within_deadline(rows)
+    _assert_stopped_within_deadline(rows, code)
+
+
+def test_a_server_whose_loop_stalls_stops_the_base_as_its_own_fault(tmp_path):
+    """Heartbeats keep coming (the server is alive) but say its loop is stalled: server_stalled, not deadman."""
+    rows = _run_deadman(tmp_path, "stall")
+    first = next(r for r in rows if r["state"] == "ESTOP")
+    assert any(x.startswith("server_stalled") for x in first["reasons"]), first
+    assert not any(x.startswith("deadman") for x in first["reasons"]), first
+    later = [r["hb_ns"] for r in rows if r["t_ns"] > first["t_ns"] and r["hb_ns"] is not None]
+    assert later and max(later) > first["hb_ns"], "the heartbeats should have kept coming"
+    frames = _wheel_velocities(rows)
+    assert any(abs(v) > 1e-3 and t < first["t_ns"] for t, _, v in frames), "the base never moved: the test proves nothing"
+    assert all(v == 0.0 for t, _, v in frames if t >= first["t_ns"])
 
 
 # == everything else, in-process ==============================================================
@@ -193,7 +211,7 @@ class Rig:
             now = self.clock.now_ns()
             self.world.step(now)
             self.loop.tick(now, self.period_ns / 1e9)
-            self.clock.wait_until(now + self.period_ns, None)
+            self.clock.advance_to(now + self.period_ns)
         return self.results[-1]
 
     def _await(self, match, ticks: int = 400):

@@ -163,6 +163,12 @@ class Driver(ABC):
 
     kind: ClassVar[str] = "device"
 
+    wait_hook: Callable[[float], None] | None = None
+    """Set by whoever runs the control loop: a lifecycle call (connect, enable) that must wait
+    ``s`` seconds for its device calls this instead of blocking, so the gateway keeps serving
+    its sockets (heartbeats, clock pings) on its one thread meanwhile; the driver then reads
+    what arrived without blocking. None = block on the device itself."""
+
     def __init__(self, *, clock: Clock = time.monotonic_ns) -> None:
         self._clock = clock
         self._lifecycle = Lifecycle.CLOSED

@@ -390,6 +390,9 @@ class OdriveAxes(MotorAxes):
     def _drain(self, block_s: float = 0.0) -> None:
         assert self._bus is not None
         timeout = block_s
+        if block_s > 0 and self.wait_hook is not None:
+            self.wait_hook(block_s)
+            timeout = 0.0
         for _ in range(_MAX_DRAIN):
             try:
                 msg = self._bus.recv(timeout=timeout)

@@ -275,7 +275,10 @@ class MavlinkPressureLink(PressureLink):
     def _drain(self, wait_s: float = 0.0) -> None:
         assert self._sock is not None
         if wait_s:
-            select.select([self._sock], [], [], wait_s)
+            if self.wait_hook is not None:
+                self.wait_hook(wait_s)
+            else:
+                select.select([self._sock], [], [], wait_s)
         for _ in range(_MAX_DRAIN):
             try:
                 data = self._sock.recv(4096)

@@ -238,6 +238,7 @@ class SimWorld:
     pressure: PressureControllerSim | None = None
     occluded: set[str] = field(default_factory=set)  # test hook: trackers the lighthouses cannot see
     extra_force: tuple[float, float] = (0.0, 0.0)  # test hook: an extra push at the handles, world, N
+    wait: Callable[[float], None] | None = None  # how a driver's wait lets time pass (set by the runner)
     _last_ns: int | None = None
     _module_nodes: list[tuple[Any, int, int]] = field(default_factory=list)
     _action: LeaderAction | None = None
@@ -267,8 +268,11 @@ class SimWorld:
             stepper(now_ns)
 
     def idle(self, seconds: float) -> None:
-        """A driver waits: time passes (really, or on the simulated clock) and the world follows."""
-        self.clock.sleep(seconds)
+        """A driver waits: time passes (really, or on the simulated clock) and the world follows.
+
+        The time passes in ``wait`` — the gateway's Pacer when a loop runs, so its sockets are
+        served meanwhile (heartbeats stamped, clock pings answered); the clock's sleep otherwise."""
+        (self.wait or self.clock.sleep)(seconds)
         self.step(self.clock.now_ns())
 
     @property
