@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 
-__all__ = ["MAX_SPEED", "Timebase", "parse_speed"]
+__all__ = ["MAX_SPEED", "Timebase", "parse_speed", "wall_seconds"]
 
 MAX_SPEED = 100.0
 """Above this a 200 Hz loop would need ticks shorter than 50 µs of wall time: no process keeps up."""
@@ -26,10 +27,11 @@ MAX_SPEED = 100.0
 class Timebase:
     """Simulated time = speed × monotonic time; `sleep` and `wall_s` turn simulated seconds into wall seconds."""
 
-    __slots__ = ("speed", "_speed_int")
+    __slots__ = ("speed", "offset_ns", "_speed_int")
 
-    def __init__(self, speed: float = 1.0) -> None:
+    def __init__(self, speed: float = 1.0, *, offset_ns: int = 0) -> None:
         self.speed = parse_speed(speed)
+        self.offset_ns = int(offset_ns)  # a test hook: a peer whose clock runs this far ahead
         self._speed_int = int(self.speed) if float(self.speed).is_integer() else None
 
     @property
@@ -38,8 +40,8 @@ class Timebase:
 
     def now_ns(self) -> int:
         if self._speed_int is not None:  # exact integer arithmetic for the usual speeds
-            return time.monotonic_ns() * self._speed_int
-        return int(time.monotonic_ns() * self.speed)
+            return time.monotonic_ns() * self._speed_int + self.offset_ns
+        return int(time.monotonic_ns() * self.speed) + self.offset_ns
 
     __call__ = now_ns
 
@@ -64,3 +66,14 @@ def parse_speed(value: float | str) -> float:
     if not math.isfinite(speed) or not 1.0 <= speed <= MAX_SPEED:
         raise ValueError(f"--speed: expected 1..{MAX_SPEED:g} (times real time), got {value!r}")
     return speed
+
+
+def wall_seconds(clock: object) -> Callable[[float], float]:
+    """The simulated-to-wall conversion of a clock: a Timebase's ``wall_s``, identity for any other
+    clock (``time.monotonic_ns`` or a test's), so a component takes either as its ``clock_ns``."""
+    wall_s = getattr(clock, "wall_s", None)
+    return wall_s if callable(wall_s) else _identity
+
+
+def _identity(seconds: float) -> float:
+    return seconds

@@ -41,6 +41,7 @@ from protocols.codec import PROTOCOL_VERSION, Encoder, Inbox, Message, encode_me
 from protocols.headset_rules import HELLO_RETRY_MS, NOT_WELCOMED, SERVER_SILENT_MS
 from protocols.links import HEADSET_REQUEST_PORT, HEADSET_STREAM_PORT, parse_endpoint
 from protocols.poses import yaw_quaternion
+from protocols.timebase import Timebase, wall_seconds
 from protocols.transport import (REQUEST_OPTIONS, STREAM_OPTIONS, CurveClientKeys, connect_url,
                                  make_socket)
 from unity_bridge.server import reply_types, stream_types
@@ -331,6 +332,7 @@ class HeadsetSim:
         self.policy = policy if policy is not None else ScriptedPolicy()
         self.versions = versions
         self._clock_ns = clock_ns
+        self._wall_s = wall_seconds(clock_ns)  # frames and timers are clock time; socket waits are wall time
         self._on_stream = on_stream
         self._out = out
         self._own_ctx = context is None
@@ -473,13 +475,13 @@ class HeadsetSim:
         then drain the stream and keep the newest message per topic. `eager` ends the frame
         as soon as stream data is waiting (the benchmark uses it to time arrivals)."""
         if self._dealer is None:
-            time.sleep(frame_ms / 1000.0)
+            time.sleep(self._wall_s(frame_ms / 1000.0))
             return []
         end = self._clock_ns() + int(frame_ms * 1e6)
         while True:
             self._timers()
             now = self._clock_ns()
-            wait_ms = max(0.0, (min(end, self._next_due_ns()) - now) / 1e6)
+            wait_ms = max(0.0, self._wall_s((min(end, self._next_due_ns()) - now) / 1e9) * 1e3)
             ready = dict(self._poller.poll(wait_ms))
             if self._dealer in ready:
                 self._drain_dealer()
@@ -664,7 +666,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="with --drop-after: reconnect S seconds after dropping")
     parser.add_argument("--clock-offset-ms", type=float, default=0.0,
                         help="pretend the headset clock is this far ahead of ours (to see clock sync work)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S seconds")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S seconds (clock time)")
+    parser.add_argument("--speed", type=float, default=1.0,
+                        help="run on the simulated clock of a --speed N session (the server's and gateway's N)")
     parser.add_argument("--until-ended", action="store_true",
                         help="exit (with goodbye) once session_state says the session ended")
     parser.add_argument("--fps", type=float, default=72.0, help="frames per second (default 72, the Quest's)")
@@ -707,8 +711,11 @@ def run(args: argparse.Namespace) -> int:
     except ScriptError as exc:
         print(f"comanip headset-sim: --script: {exc}", file=sys.stderr)
         return 2
-    offset_ns = int(args.clock_offset_ms * 1e6)
-    clock = (lambda: time.monotonic_ns() + offset_ns) if offset_ns else time.monotonic_ns
+    try:
+        clock = Timebase(args.speed, offset_ns=int(args.clock_offset_ms * 1e6))
+    except ValueError as exc:
+        print(f"comanip headset-sim: {exc}", file=sys.stderr)
+        return 2
 
     def out(line: str) -> None:
         print(line, flush=True)
@@ -719,13 +726,13 @@ def run(args: argparse.Namespace) -> int:
                      policy=policy, out=out)
     sim.connect()
     frame_ms = 1000.0 / args.fps
-    started = time.monotonic()
+    started = clock.now_ns() / 1e9
     welcomed_at = dropped_at = None
     aligned = not args.align
     try:
         while not stop.is_set():
             sim.step(frame_ms)
-            now = time.monotonic()
+            now = clock.now_ns() / 1e9  # --drop-after, --rejoin-after and --duration are clock seconds
             if args.duration is not None and now - started >= args.duration:
                 break
             if sim.welcomed and welcomed_at is None:

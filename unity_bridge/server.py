@@ -38,6 +38,7 @@ from protocols.codec import (SUPPORTED_VERSIONS, Encoder, Inbox, Message, Versio
                              negotiate_version)
 from protocols.headset_rules import NOT_WELCOMED
 from protocols.schema import message_types
+from protocols.timebase import wall_seconds
 from protocols.transport import (AllowListAuthenticator, SocketMonitor, bind, frame_fd, make_socket,
                                  send_routed, start_authenticator)
 from unity_bridge.config import HeadsetLinkConfig
@@ -192,6 +193,7 @@ class HeadsetLink:
                  tap: Tap | None = None, context: zmq.Context | None = None) -> None:
         self.config = config or HeadsetLinkConfig()
         self._clock_ns = clock_ns
+        self._wall_s = wall_seconds(clock_ns)
         self._tap = tap
         keys = self.config.server_keys()
         self._own_ctx = context is None
@@ -308,7 +310,8 @@ class HeadsetLink:
         if self._closed:
             raise RuntimeError("HeadsetLink is closed")
         events: list[HeadsetEvent] = []
-        # The wait is real time; timers run on the (injectable) clock that stamps messages.
+        # The wait is real time; timers run on the (injectable) clock that stamps messages, which
+        # under --speed N runs N times faster (a Timebase: its wall_s turns timer waits into wall time).
         deadline = time.monotonic_ns() + max(0, timeout_ms) * 1_000_000
         while True:
             self._service(events)
@@ -316,7 +319,7 @@ class HeadsetLink:
             if events or left_ns <= 0:
                 return events
             now = self._clock_ns()
-            wait_ns = min(left_ns, self._next_timer_ns(now) - now)
+            wait_ns = min(left_ns, int(self._wall_s((self._next_timer_ns(now) - now) / 1e9) * 1e9))
             self._poller.poll(max(1, -(-wait_ns // 1_000_000)))
 
     def close(self) -> None:
