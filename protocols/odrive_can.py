@@ -44,7 +44,8 @@ import math
 import struct
 from dataclasses import dataclass, fields
 from enum import IntEnum, IntFlag
-from typing import ClassVar, NamedTuple, Union
+from collections.abc import Callable
+from typing import Any, ClassVar, NamedTuple, Union
 
 NODE_ID_MAX = 0x3F
 CMD_ID_BITS = 5
@@ -233,6 +234,7 @@ FIRMWARE_OLDEST = Firmware(0, 5, 1)
 FIRMWARE_NEWEST = Firmware(0, 5, 6)
 #: First firmware that answers a getter sent as a zero-length data frame.
 FIRMWARE_DLC0_GETTERS = Firmware(0, 5, 5)
+_FW_052, _FW_053, _FW_056 = Firmware(0, 5, 2), Firmware(0, 5, 3), Firmware(0, 5, 6)
 
 #: Commands that exist only from a given firmware on.
 _INTRODUCED: dict[CmdId, Firmware] = {
@@ -306,11 +308,12 @@ class Frame:
 
 def arbitration_id(node_id: int, cmd: int) -> int:
     """``node_id << 5 | cmd``, with both checked against their bit widths."""
-    if not 0 <= int(node_id) <= NODE_ID_MAX:
+    n, c = int(node_id), int(cmd)
+    if not 0 <= n <= NODE_ID_MAX:
         raise ValueError(f"node_id {node_id} is outside 0..{NODE_ID_MAX} (6 bits)")
-    if not 0 <= int(cmd) <= CMD_ID_MASK:
+    if not 0 <= c <= CMD_ID_MASK:
         raise ValueError(f"command id {cmd} is outside 0..{CMD_ID_MASK} (5 bits)")
-    return int(node_id) << CMD_ID_BITS | int(cmd)
+    return n << CMD_ID_BITS | c
 
 
 def split_id(can_id: int) -> tuple[int, int]:
@@ -353,6 +356,19 @@ def _scaled_i16(name: str, value: float, scale: float) -> int:
 
 def _pad(payload: bytes) -> bytes:
     return payload.ljust(FRAME_LEN, b"\x00")
+
+
+# Compiled once: a control tick encodes eight setpoints and decodes a few replies.
+_F32 = struct.Struct("<f")
+_F32X2 = struct.Struct("<ff")
+_F32_I16X2 = struct.Struct("<fhh")
+_U32 = struct.Struct("<I")
+_U32X2 = struct.Struct("<II")
+_U32_U8X4 = struct.Struct("<IBBBB")
+_U64 = struct.Struct("<Q")
+_I32 = struct.Struct("<i")
+_I32X2 = struct.Struct("<ii")
+_U8 = struct.Struct("<B")
 
 
 # ---------------------------------------------------------------- host → axis commands
@@ -522,54 +538,48 @@ Command = Union[
     Request,
 ]
 
-_NO_PAYLOAD = (Estop, StartAnticogging, Reboot, ClearErrors)
-_ONE_FLOAT = {
-    SetInputTorque: "input_torque",
-    SetVelLimit: "velocity_limit",
-    SetTrajVelLimit: "traj_vel_limit",
-    SetTrajInertia: "traj_inertia",
-    SetPosGain: "pos_gain",
-}
-_TWO_FLOATS = {
-    SetInputVel: ("input_vel", "input_torque_ff"),
-    SetLimits: ("velocity_limit", "current_limit"),
-    SetTrajAccelLimits: ("traj_accel_limit", "traj_decel_limit"),
-    SetVelGains: ("vel_gain", "vel_integrator_gain"),
+def _one_float(name: str) -> Callable[[Any], bytes]:
+    return lambda c: _F32.pack(_finite(name, getattr(c, name)))
+
+
+def _two_floats(a: str, b: str) -> Callable[[Any], bytes]:
+    return lambda c: _F32X2.pack(_finite(a, getattr(c, a)), _finite(b, getattr(c, b)))
+
+
+#: Command type -> its unpadded payload; every packer validates every value it packs.
+_PAYLOAD: dict[type, Callable[[Any], bytes]] = {
+    Estop: lambda c: b"",
+    StartAnticogging: lambda c: b"",
+    Reboot: lambda c: b"",
+    ClearErrors: lambda c: b"",
+    SetInputTorque: _one_float("input_torque"),
+    SetVelLimit: _one_float("velocity_limit"),
+    SetTrajVelLimit: _one_float("traj_vel_limit"),
+    SetTrajInertia: _one_float("traj_inertia"),
+    SetPosGain: _one_float("pos_gain"),
+    SetInputVel: _two_floats("input_vel", "input_torque_ff"),
+    SetLimits: _two_floats("velocity_limit", "current_limit"),
+    SetTrajAccelLimits: _two_floats("traj_accel_limit", "traj_decel_limit"),
+    SetVelGains: _two_floats("vel_gain", "vel_integrator_gain"),
+    SetAxisState: lambda c: _U32.pack(AxisState(c.requested_state)),
+    SetAxisNodeId: lambda c: _U32.pack(_int_range("node_id", c.node_id, 0, NODE_ID_MAX)),
+    SetControllerMode: lambda c: _I32X2.pack(ControlMode(c.control_mode), InputMode(c.input_mode)),
+    SetInputPos: lambda c: _F32_I16X2.pack(
+        _finite("input_pos", c.input_pos),
+        _scaled_i16("vel_ff", c.vel_ff, 0.001),
+        _scaled_i16("torque_ff", c.torque_ff, 0.001),
+    ),
+    SetLinearCount: lambda c: _I32.pack(_int_range("position", c.position, -(2**31), 2**31 - 1)),
+    GetAdcVoltage: lambda c: _U8.pack(_int_range("gpio", c.gpio, 0, 255)),
 }
 
 
 def _payload(command: Command) -> bytes:
     """The unpadded payload of a command; validates every value."""
-    kind = type(command)
-    if isinstance(command, _NO_PAYLOAD):
-        return b""
-    if kind in _ONE_FLOAT:
-        name = _ONE_FLOAT[kind]
-        return struct.pack("<f", _finite(name, getattr(command, name)))
-    if kind in _TWO_FLOATS:
-        a, b = _TWO_FLOATS[kind]
-        return struct.pack("<ff", _finite(a, getattr(command, a)), _finite(b, getattr(command, b)))
-    if isinstance(command, SetAxisState):
-        state = AxisState(command.requested_state)
-        return struct.pack("<I", state)
-    if isinstance(command, SetAxisNodeId):
-        return struct.pack("<I", _int_range("node_id", command.node_id, 0, NODE_ID_MAX))
-    if isinstance(command, SetControllerMode):
-        return struct.pack(
-            "<ii", ControlMode(command.control_mode), InputMode(command.input_mode)
-        )
-    if isinstance(command, SetInputPos):
-        return struct.pack(
-            "<fhh",
-            _finite("input_pos", command.input_pos),
-            _scaled_i16("vel_ff", command.vel_ff, 0.001),
-            _scaled_i16("torque_ff", command.torque_ff, 0.001),
-        )
-    if isinstance(command, SetLinearCount):
-        return struct.pack("<i", _int_range("position", command.position, -(2**31), 2**31 - 1))
-    if isinstance(command, GetAdcVoltage):
-        return struct.pack("<B", _int_range("gpio", command.gpio, 0, 255))
-    raise TypeError(f"not an ODrive command: {command!r}")
+    pack = _PAYLOAD.get(type(command))
+    if pack is None:
+        raise TypeError(f"not an ODrive command: {command!r}")
+    return pack(command)
 
 
 def encode(node_id: int, command: Command, firmware: Firmware = FIRMWARE_NEWEST) -> Frame:
@@ -589,14 +599,84 @@ def encode(node_id: int, command: Command, firmware: Firmware = FIRMWARE_NEWEST)
             )
         return Frame(can_id, b"")
     cmd = command.CMD
-    if isinstance(command, SetLimits) and firmware < Firmware(0, 5, 2):
+    if isinstance(command, SetLimits) and firmware < _FW_052:
         raise ValueError("firmware 0.5.1 has Set_Vel_Limit (one float) at 0x00F, not Set_Limits")
-    if isinstance(command, SetVelLimit) and firmware >= Firmware(0, 5, 2):
+    if isinstance(command, SetVelLimit) and firmware >= _FW_052:
         raise ValueError(f"firmware {firmware} has Set_Limits (velocity, current) at 0x00F")
-    if not supports(cmd, firmware):
+    if cmd in _INTRODUCED and not supports(cmd, firmware):
         raise ValueError(f"{cmd.name} does not exist before firmware {_INTRODUCED[cmd]}")
     payload = _payload(command)
     return Frame(arbitration_id(node_id, cmd), _pad(payload) if payload else b"")
+
+
+def _need(cmd: CmdId, data: bytes, n: int, what: str = "") -> None:
+    if len(data) < n:
+        raise ValueError(f"{cmd.name}{what} needs {n} data bytes, frame has {len(data)}")
+
+
+def _set_axis_state(data: bytes, fw: Firmware) -> SetAxisState:
+    _need(CmdId.SET_AXIS_STATE, data, 4)
+    raw = _I32.unpack_from(data)[0]
+    try:
+        return SetAxisState(AxisState(raw))
+    except ValueError:
+        raise ValueError(f"SET_AXIS_STATE carries unknown state {raw}") from None
+
+
+def _set_controller_mode(data: bytes, fw: Firmware) -> SetControllerMode:
+    _need(CmdId.SET_CONTROLLER_MODE, data, 8)
+    control, inp = _I32X2.unpack_from(data)
+    return SetControllerMode(ControlMode(control), InputMode(inp))
+
+
+def _set_input_pos(data: bytes, fw: Firmware) -> SetInputPos:
+    _need(CmdId.SET_INPUT_POS, data, 8)
+    pos, vel_ff, torque_ff = _F32_I16X2.unpack_from(data)
+    return SetInputPos(pos, vel_ff * 0.001, torque_ff * 0.001)
+
+
+def _set_limits(data: bytes, fw: Firmware) -> SetLimits | SetVelLimit:
+    if fw < _FW_052:
+        _need(CmdId.SET_LIMITS, data, 4)
+        return SetVelLimit(*_F32.unpack_from(data))
+    _need(CmdId.SET_LIMITS, data, 8)
+    return SetLimits(*_F32X2.unpack_from(data))
+
+
+def _unpacked(cmd: CmdId, layout: struct.Struct, kind: Callable[..., Any]) -> Callable[[bytes, Firmware], Any]:
+    def decode(data: bytes, fw: Firmware) -> Any:
+        _need(cmd, data, layout.size)
+        return kind(*layout.unpack_from(data))
+    return decode
+
+
+def _get_adc_voltage(data: bytes, fw: Firmware) -> GetAdcVoltage:
+    _need(CmdId.GET_ADC_VOLTAGE, data, 1)
+    return GetAdcVoltage(data[0])
+
+
+#: Host -> axis command id -> its decoder (ids absent here carry nothing an axis acts on).
+_COMMAND_DECODERS: dict[CmdId, Callable[[bytes, Firmware], Any]] = {
+    CmdId.ESTOP: lambda data, fw: Estop(),
+    CmdId.START_ANTICOGGING: lambda data, fw: StartAnticogging(),
+    CmdId.REBOOT: lambda data, fw: Reboot(),
+    CmdId.CLEAR_ERRORS: lambda data, fw: ClearErrors(),
+    CmdId.SET_AXIS_NODE_ID: _unpacked(CmdId.SET_AXIS_NODE_ID, _U32, SetAxisNodeId),
+    CmdId.SET_AXIS_STATE: _set_axis_state,
+    CmdId.SET_CONTROLLER_MODE: _set_controller_mode,
+    CmdId.SET_INPUT_POS: _set_input_pos,
+    CmdId.SET_INPUT_VEL: _unpacked(CmdId.SET_INPUT_VEL, _F32X2, SetInputVel),
+    CmdId.SET_INPUT_TORQUE: _unpacked(CmdId.SET_INPUT_TORQUE, _F32, SetInputTorque),
+    CmdId.SET_LIMITS: _set_limits,
+    CmdId.SET_TRAJ_VEL_LIMIT: _unpacked(CmdId.SET_TRAJ_VEL_LIMIT, _F32, SetTrajVelLimit),
+    CmdId.SET_TRAJ_ACCEL_LIMITS: _unpacked(CmdId.SET_TRAJ_ACCEL_LIMITS, _F32X2, SetTrajAccelLimits),
+    CmdId.SET_TRAJ_INERTIA: _unpacked(CmdId.SET_TRAJ_INERTIA, _F32, SetTrajInertia),
+    CmdId.SET_LINEAR_COUNT: _unpacked(CmdId.SET_LINEAR_COUNT, _I32, SetLinearCount),
+    CmdId.SET_POS_GAIN: _unpacked(CmdId.SET_POS_GAIN, _F32, SetPosGain),
+    CmdId.SET_VEL_GAINS: _unpacked(CmdId.SET_VEL_GAINS, _F32X2, SetVelGains),
+    CmdId.GET_ADC_VOLTAGE: _get_adc_voltage,
+}
+_CMD_BY_ID: dict[int, CmdId] = {int(c): c for c in CmdId}
 
 
 def decode_command(frame: Frame, firmware: Firmware = FIRMWARE_NEWEST) -> Command | None:
@@ -606,11 +686,10 @@ def decode_command(frame: Frame, firmware: Firmware = FIRMWARE_NEWEST) -> Comman
     to an axis, a getter the firmware would not answer, unknown commands).
     Raises ``ValueError`` for a frame too short for its command.
     """
-    try:
-        cmd = CmdId(frame.cmd_id)
-    except ValueError:
+    cmd = _CMD_BY_ID.get(frame.arbitration_id & CMD_ID_MASK)
+    if cmd is None:
         return None
-    if not supports(cmd, firmware):
+    if cmd in _INTRODUCED and not supports(cmd, firmware):
         return None
     if cmd in GETTERS:
         if frame.is_remote:
@@ -618,60 +697,10 @@ def decode_command(frame: Frame, firmware: Firmware = FIRMWARE_NEWEST) -> Comman
         if frame.dlc == 0 and firmware >= FIRMWARE_DLC0_GETTERS:
             return Request(cmd, remote=False)
         return None
-    if frame.is_remote or cmd in (CmdId.CANOPEN_NMT, CmdId.HEARTBEAT, CmdId.SET_AXIS_STARTUP_CONFIG):
+    if frame.is_remote:
         return None
-    data = frame.data
-
-    def need(n: int) -> bytes:
-        if len(data) < n:
-            raise ValueError(f"{cmd.name} needs {n} data bytes, frame has {len(data)}")
-        return data[:n]
-
-    if cmd is CmdId.ESTOP:
-        return Estop()
-    if cmd is CmdId.START_ANTICOGGING:
-        return StartAnticogging()
-    if cmd is CmdId.REBOOT:
-        return Reboot()
-    if cmd is CmdId.CLEAR_ERRORS:
-        return ClearErrors()
-    if cmd is CmdId.SET_AXIS_NODE_ID:
-        return SetAxisNodeId(struct.unpack("<I", need(4))[0])
-    if cmd is CmdId.SET_AXIS_STATE:
-        raw = struct.unpack("<i", need(4))[0]
-        try:
-            return SetAxisState(AxisState(raw))
-        except ValueError:
-            raise ValueError(f"SET_AXIS_STATE carries unknown state {raw}") from None
-    if cmd is CmdId.SET_CONTROLLER_MODE:
-        control, inp = struct.unpack("<ii", need(8))
-        return SetControllerMode(ControlMode(control), InputMode(inp))
-    if cmd is CmdId.SET_INPUT_POS:
-        pos, vel_ff, torque_ff = struct.unpack("<fhh", need(8))
-        return SetInputPos(pos, vel_ff * 0.001, torque_ff * 0.001)
-    if cmd is CmdId.SET_INPUT_VEL:
-        return SetInputVel(*struct.unpack("<ff", need(8)))
-    if cmd is CmdId.SET_INPUT_TORQUE:
-        return SetInputTorque(*struct.unpack("<f", need(4)))
-    if cmd is CmdId.SET_LIMITS:
-        if firmware < Firmware(0, 5, 2):
-            return SetVelLimit(*struct.unpack("<f", need(4)))
-        return SetLimits(*struct.unpack("<ff", need(8)))
-    if cmd is CmdId.SET_TRAJ_VEL_LIMIT:
-        return SetTrajVelLimit(*struct.unpack("<f", need(4)))
-    if cmd is CmdId.SET_TRAJ_ACCEL_LIMITS:
-        return SetTrajAccelLimits(*struct.unpack("<ff", need(8)))
-    if cmd is CmdId.SET_TRAJ_INERTIA:
-        return SetTrajInertia(*struct.unpack("<f", need(4)))
-    if cmd is CmdId.SET_LINEAR_COUNT:
-        return SetLinearCount(*struct.unpack("<i", need(4)))
-    if cmd is CmdId.SET_POS_GAIN:
-        return SetPosGain(*struct.unpack("<f", need(4)))
-    if cmd is CmdId.SET_VEL_GAINS:
-        return SetVelGains(*struct.unpack("<ff", need(8)))
-    if cmd is CmdId.GET_ADC_VOLTAGE:
-        return GetAdcVoltage(need(1)[0])
-    return None
+    decode = _COMMAND_DECODERS.get(cmd)
+    return None if decode is None else decode(frame.data, firmware)  # type: ignore[no-any-return]
 
 
 # ------------------------------------------------------------------ axis → host replies
@@ -845,6 +874,66 @@ def encode_reply(node_id: int, reply: Reply, firmware: Firmware = FIRMWARE_NEWES
     return Frame(arbitration_id(node_id, reply.CMD), _pad(data))
 
 
+def _heartbeat(data: bytes, fw: Firmware) -> Heartbeat:
+    _need(CmdId.HEARTBEAT, data, 8, " reply")
+    if fw < _FW_053:
+        error, state = _U32X2.unpack_from(data)
+        return Heartbeat(AxisError(error), _state(state))
+    error, state, motor, encoder, controller = _U32_U8X4.unpack_from(data)
+    trajectory_done = bool(controller & 0x80)
+    if fw < _FW_056:
+        return Heartbeat(AxisError(error), _state(state), trajectory_done=trajectory_done)
+    return Heartbeat(
+        AxisError(error),
+        _state(state),
+        motor_error_flag=bool(motor & 0x01),
+        encoder_error_flag=bool(encoder & 0x01),
+        controller_error_flag=bool(controller & 0x01),
+        trajectory_done=trajectory_done,
+    )
+
+
+def _reply(cmd: CmdId, layout: struct.Struct, kind: Callable[..., Any],
+           flag: Callable[[int], Any] | None = None) -> Callable[[bytes, Firmware], Any]:
+    def decode(data: bytes, fw: Firmware) -> Any:
+        _need(cmd, data, layout.size, " reply")
+        values = layout.unpack_from(data)
+        return kind(flag(values[0])) if flag is not None else kind(*values)
+    return decode
+
+
+def _motor_error(data: bytes, fw: Firmware) -> MotorErrorReply:
+    layout = _U32 if fw < _FW_052 else _U64
+    _need(CmdId.GET_MOTOR_ERROR, data, layout.size, " reply")
+    return MotorErrorReply(MotorError(layout.unpack_from(data)[0]))
+
+
+def _bus_voltage(data: bytes, fw: Firmware) -> BusVoltageCurrent | VbusVoltage:
+    if fw < _FW_056:
+        _need(CmdId.GET_BUS_VOLTAGE_CURRENT, data, 4, " reply")
+        return VbusVoltage(*_F32.unpack_from(data))
+    _need(CmdId.GET_BUS_VOLTAGE_CURRENT, data, 8, " reply")
+    return BusVoltageCurrent(*_F32X2.unpack_from(data))
+
+
+#: Axis -> host command id -> its decoder (ids absent here carry no reply).
+_REPLY_DECODERS: dict[int, tuple[CmdId, Callable[[bytes, Firmware], Any]]] = {
+    int(cmd): (cmd, fn) for cmd, fn in {
+        CmdId.HEARTBEAT: _heartbeat,
+        CmdId.GET_ENCODER_ESTIMATES: _reply(CmdId.GET_ENCODER_ESTIMATES, _F32X2, EncoderEstimates),
+        CmdId.GET_MOTOR_ERROR: _motor_error,
+        CmdId.GET_ENCODER_ERROR: _reply(CmdId.GET_ENCODER_ERROR, _U32, EncoderErrorReply, EncoderError),
+        CmdId.GET_SENSORLESS_ERROR: _reply(CmdId.GET_SENSORLESS_ERROR, _U32, SensorlessErrorReply),
+        CmdId.GET_CONTROLLER_ERROR: _reply(CmdId.GET_CONTROLLER_ERROR, _U32, ControllerErrorReply, ControllerError),
+        CmdId.GET_ENCODER_COUNT: _reply(CmdId.GET_ENCODER_COUNT, _I32X2, EncoderCount),
+        CmdId.GET_IQ: _reply(CmdId.GET_IQ, _F32X2, Iq),
+        CmdId.GET_SENSORLESS_ESTIMATES: _reply(CmdId.GET_SENSORLESS_ESTIMATES, _F32X2, SensorlessEstimates),
+        CmdId.GET_BUS_VOLTAGE_CURRENT: _bus_voltage,
+        CmdId.GET_ADC_VOLTAGE: _reply(CmdId.GET_ADC_VOLTAGE, _F32, AdcVoltage),
+    }.items()
+}
+
+
 def decode_reply(frame: Frame, firmware: Firmware = FIRMWARE_NEWEST) -> Reply | None:
     """Read an axis → host frame; None for a request, or an ID that carries no reply.
 
@@ -852,61 +941,13 @@ def decode_reply(frame: Frame, firmware: Firmware = FIRMWARE_NEWEST) -> Reply | 
     """
     if frame.is_remote:
         return None
-    try:
-        cmd = CmdId(frame.cmd_id)
-    except ValueError:
+    entry = _REPLY_DECODERS.get(frame.arbitration_id & CMD_ID_MASK)
+    if entry is None:
         return None
-    if not supports(cmd, firmware):
+    cmd, decode = entry
+    if cmd in _INTRODUCED and not supports(cmd, firmware):
         return None
-    data = frame.data
-
-    def need(n: int) -> bytes:
-        if len(data) < n:
-            raise ValueError(f"{cmd.name} reply needs {n} data bytes, frame has {len(data)}")
-        return data[:n]
-
-    if cmd is CmdId.HEARTBEAT:
-        raw = need(8)
-        error = AxisError(struct.unpack_from("<I", raw)[0])
-        if firmware < Firmware(0, 5, 3):
-            return Heartbeat(error, _state(struct.unpack_from("<I", raw, 4)[0]))
-        state = _state(raw[4])
-        trajectory_done = bool(raw[7] & 0x80)
-        if firmware < Firmware(0, 5, 6):
-            return Heartbeat(error, state, trajectory_done=trajectory_done)
-        return Heartbeat(
-            error,
-            state,
-            motor_error_flag=bool(raw[5] & 0x01),
-            encoder_error_flag=bool(raw[6] & 0x01),
-            controller_error_flag=bool(raw[7] & 0x01),
-            trajectory_done=trajectory_done,
-        )
-    if cmd is CmdId.GET_ENCODER_ESTIMATES:
-        return EncoderEstimates(*struct.unpack("<ff", need(8)))
-    if cmd is CmdId.GET_MOTOR_ERROR:
-        if firmware < Firmware(0, 5, 2):
-            return MotorErrorReply(MotorError(struct.unpack("<I", need(4))[0]))
-        return MotorErrorReply(MotorError(struct.unpack("<Q", need(8))[0]))
-    if cmd is CmdId.GET_ENCODER_ERROR:
-        return EncoderErrorReply(EncoderError(struct.unpack("<I", need(4))[0]))
-    if cmd is CmdId.GET_SENSORLESS_ERROR:
-        return SensorlessErrorReply(struct.unpack("<I", need(4))[0])
-    if cmd is CmdId.GET_CONTROLLER_ERROR:
-        return ControllerErrorReply(ControllerError(struct.unpack("<I", need(4))[0]))
-    if cmd is CmdId.GET_ENCODER_COUNT:
-        return EncoderCount(*struct.unpack("<ii", need(8)))
-    if cmd is CmdId.GET_IQ:
-        return Iq(*struct.unpack("<ff", need(8)))
-    if cmd is CmdId.GET_SENSORLESS_ESTIMATES:
-        return SensorlessEstimates(*struct.unpack("<ff", need(8)))
-    if cmd is CmdId.GET_BUS_VOLTAGE_CURRENT:
-        if firmware < Firmware(0, 5, 6):
-            return VbusVoltage(*struct.unpack("<f", need(4)))
-        return BusVoltageCurrent(*struct.unpack("<ff", need(8)))
-    if cmd is CmdId.GET_ADC_VOLTAGE:
-        return AdcVoltage(*struct.unpack("<f", need(4)))
-    return None
+    return decode(frame.data, firmware)  # type: ignore[no-any-return]
 
 
 # ---------------------------------------------------------------------- bus arithmetic
