@@ -88,6 +88,9 @@ def _serve_options(p: argparse.ArgumentParser, *, session_positional: bool) -> N
         who.add_argument("--participant", help="start a new session for this participant")
     _data_option(p)
     p.add_argument("--time-scale", type=float, help="multiply the procedure's waits (new sessions; default 1)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="run on a simulated clock N times faster than real time, with the gateway --sim and "
+                        "headset-sim given the same --speed (every wait, rate and timeout scales alike)")
     p.add_argument("--script", type=Path, help="run non-interactively, driven by this operator script")
     p.add_argument("--host", default="127.0.0.1", help="where the headset link binds (default 127.0.0.1)")
     p.add_argument("--headset-stream-port", type=int, default=5560)
@@ -234,6 +237,11 @@ def _serve(args: argparse.Namespace) -> int:
                                         request_port=args.headset_request_port, keys_dir=args.keys_dir)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
+    from protocols.timebase import Timebase
+
+    timebase = Timebase(args.speed)  # a bad --speed is a ValueError: one line, exit 2
+    if not timebase.real_time and not (_loopback(args.gateway) and _loopback(args.host)):
+        raise CliError("--speed is for simulated sessions on loopback (a real robot and headset run in real time)")
     gateway_keys = CurveClientKeys.load(*args.gateway_keys) if args.gateway_keys else None
     if gateway_keys is None and not _loopback(args.gateway):
         raise CliError(f"the gateway at {args.gateway} is off loopback: give --gateway-keys (CURVE)")
@@ -255,15 +263,15 @@ def _serve(args: argparse.Namespace) -> int:
              "gateway": f"{args.gateway}:{args.gateway_command_port}"}
     recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live, hosts=hosts)
     try:
-        headset = HeadsetLink(link_config, tap=headset_tap(recorder))
+        headset = HeadsetLink(link_config, tap=headset_tap(recorder), clock_ns=timebase)
     except (ConfigError, OSError) as exc:
         recorder.close()
         raise CliError(f"headset link: {exc}") from None
     gateway = GatewayLink(args.gateway, args.gateway_command_port, args.gateway_state_port, keys=gateway_keys,
-                          tap=gateway_tap(recorder))
+                          tap=gateway_tap(recorder), clock_ns=timebase)
     out(f"headset link: stream {args.host}:{headset.stream_port}, requests {args.host}:{headset.request_port}; "
         f"gateway {args.gateway}:{args.gateway_command_port} (state :{args.gateway_state_port})")
-    runner = Runner(session, db, headset, gateway, recorder=recorder)
+    runner = Runner(session, db, headset, gateway, recorder=recorder, clock_ns=timebase)
     operator = (ScriptedOperator(rules, out=out) if rules is not None else InteractiveConsole(out=out))
     stopping = {"flag": False}
 

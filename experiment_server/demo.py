@@ -7,9 +7,11 @@ script), and the headset simulator (`comanip headset-sim`, which answers the sur
 TLX). The demo watches the server's headset stream like any headset would to show progress,
 then analyses the session and says where everything is.
 
-Real time, fewer sets: the procedure runs at its real pace (5 s pauses, ~5-7 s tasks) and the
-demo runs 2 of the 16 sets by default, which takes about three minutes; `--sets 16` is the full
-16 x 8 session. Familiarization is ended by the script after a moment.
+`--speed N` runs all three processes on one simulated clock N times faster than real time
+(protocols/timebase.py): every wait, rate, deadman and watchdog scales alike, so
+`--sets 16 --speed 10` is the full 16 x 8 paper session through the real gateway in a few minutes.
+At `--speed 1` (real time) the procedure runs at its real pace (5 s pauses, ~5-7 s tasks).
+Familiarization is ended by the script after a moment.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import yaml
 import zmq
 
 from protocols.codec import Inbox
+from protocols.timebase import parse_speed
 
 REPO_STUDY = Path(__file__).resolve().parents[1] / "studies" / "paper.yaml"
 OPERATOR_SCRIPT = "auto_operator.yaml"
@@ -40,6 +43,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo-output"),
                         help="folder for the demo's data directory and analysis (default: ./demo-output)")
     parser.add_argument("--sets", type=int, default=2, help="sets to run (default 2; 16 = the full session)")
+    parser.add_argument("--speed", type=float, default=1.0,
+                        help="N times faster than real time, every process on one simulated clock (default 1)")
     parser.add_argument("--study", type=Path, default=REPO_STUDY, help="study file (default: studies/paper.yaml)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the simulated participant and its answers")
     parser.add_argument("--live", action="store_true", help="also stream the recording to a rerun viewer")
@@ -146,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     try:
+        speed = parse_speed(args.speed)
         study = demo_study(args.study, args.sets, out / "demo-study.yaml")
     except (OSError, ValueError, yaml.YAMLError) as exc:
         print(f"comanip demo: {exc}", file=sys.stderr)
@@ -160,7 +166,8 @@ def run(args: argparse.Namespace) -> int:
         print(made.stderr, file=sys.stderr)
         return 2
     participant = made.stdout.split()[0]
-    print(f"comanip demo: participant {participant}, {args.sets} set(s) of 8 tasks, real-time pace")
+    pace = "real-time pace" if speed == 1.0 else f"{speed:g}x real time on one simulated clock"
+    print(f"comanip demo: participant {participant}, {args.sets} set(s) of 8 tasks, {pace}")
     print(f"  gateway (simulated robot)  command :{command_port}  state :{state_port}")
     print(f"  experiment server          headset stream :{stream_port}  requests :{request_port}")
 
@@ -178,8 +185,9 @@ def run(args: argparse.Namespace) -> int:
         threads.append((t, log))
 
     start("gateway", _comanip("gateway", "--sim", "--command-port", str(command_port), "--state-port", str(state_port),
-                              "--goal-from", f"tcp://127.0.0.1:{stream_port}", "--seed", str(args.seed)))
-    serve_argv = ["serve", "--study", str(study), "--participant", participant, "--data", str(data),
+                              "--goal-from", f"tcp://127.0.0.1:{stream_port}", "--seed", str(args.seed),
+                              "--speed", f"{speed:g}"))
+    serve_argv = ["serve", "--study", str(study), "--participant", participant, "--data", str(data), "--speed", f"{speed:g}",
                   "--script", str(script), "--headset-stream-port", str(stream_port),
                   "--headset-request-port", str(request_port), "--gateway-command-port", str(command_port),
                   "--gateway-state-port", str(state_port)]
@@ -187,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
         serve_argv.append("--live")
     start("server", _comanip(*serve_argv))
     start("headset", _comanip("headset-sim", "--connect", f"127.0.0.1:{stream_port}", "--request-port",
-                              str(request_port), "--seed", str(args.seed), "--until-ended"))
+                              str(request_port), "--seed", str(args.seed), "--until-ended", "--speed", f"{speed:g}"))
     progress = Progress(stream_port)
     code = 0
     try:
