@@ -555,7 +555,7 @@ class GatewayLoop:
             pressures = tuple((bias,) * 4 for _ in range(n_joints))
         elif est.q is not None and dt > 0:
             out = self.mrac.step(est.q, dt)
-            pressures = tuple(tuple(float(p) for p in row) for row in out.pressures_kpa)
+            pressures = out.pressure_rows
         else:  # joint angles unknown this tick: hold (the supervisor stops the base anyway)
             pressures = self._last_pressures or tuple((self._bias_kpa(),) * 4 for _ in range(n_joints))
         return ActuatorCommand(twist, pressures)

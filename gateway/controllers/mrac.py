@@ -38,7 +38,8 @@ Pressure map per joint: four chambers in two antagonistic pairs,
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from collections.abc import Sequence
 from enum import Enum
 
 import numpy as np
@@ -54,25 +55,56 @@ class MracMode(str, Enum):
     FROZEN = "frozen"
 
 
-@dataclass(frozen=True)
 class MracOutput:
-    """One tick: torques (pair offsets, kPa), chamber pressures (3 joints x [u+, u-, v+, v-])."""
+    """One tick: torques (pair offsets, kPa), chamber pressures (3 joints x [u+, u-, v+, v-]).
 
-    tau: np.ndarray
-    pressures_kpa: np.ndarray
-    q_d: np.ndarray
-    mode: MracMode
-    steady: bool
+    Values are kept as floats (``pressure_rows`` is what the gateway sends); the array
+    views are built when asked for.
+    """
+
+    __slots__ = ("tau_values", "pressure_rows", "q_d_values", "mode", "steady")
+
+    def __init__(self, tau: tuple[float, ...], pressure_rows: tuple[tuple[float, ...], ...],
+                 q_d: tuple[float, ...], mode: MracMode, steady: bool) -> None:
+        self.tau_values = tau
+        self.pressure_rows = pressure_rows
+        self.q_d_values = q_d
+        self.mode = mode
+        self.steady = steady
+
+    @property
+    def tau(self) -> np.ndarray:
+        return np.array(self.tau_values)
+
+    @property
+    def pressures_kpa(self) -> np.ndarray:
+        return np.array(self.pressure_rows)
+
+    @property
+    def q_d(self) -> np.ndarray:
+        return np.array(self.q_d_values)
+
+
+def _pressures(tau: list[float], p_bias_kpa: float, gains: MracGains) -> tuple[tuple[tuple[float, ...], ...], list[bool]]:
+    """``torques_to_pressures`` on floats: (rows of [u+, u-, v+, v-], clamped flag per coordinate)."""
+    k, lo, hi = gains.kpa_per_torque, gains.p_min_kpa, gains.p_max_kpa
+    rows: list[tuple[float, ...]] = []
+    clamped: list[bool] = []
+    for j in range(0, len(tau), 2):
+        tu, tv = tau[j] * k, tau[j + 1] * k
+        raw = (p_bias_kpa + tu, p_bias_kpa + -tu, p_bias_kpa + tv, p_bias_kpa + -tv)
+        row = tuple(min(max(r, lo), hi) for r in raw)  # np.clip, NaN kept
+        rows.append(row)
+        clamped.append(raw[0] != row[0] or raw[1] != row[1])
+        clamped.append(raw[2] != row[2] or raw[3] != row[3])
+    return tuple(rows), clamped
 
 
 def torques_to_pressures(tau: np.ndarray, p_bias_kpa: float, gains: MracGains) -> tuple[np.ndarray, np.ndarray]:
     """Antagonistic map around the bias; returns (pressures (joints, 4), clamped flag per coordinate)."""
-    t = np.asarray(tau, dtype=float).reshape(-1, 2) * gains.kpa_per_torque
-    raw = p_bias_kpa + np.stack([t[:, 0], -t[:, 0], t[:, 1], -t[:, 1]], axis=1)
-    pressures = np.clip(raw, gains.p_min_kpa, gains.p_max_kpa)
-    hit = raw != pressures
-    clamped = np.stack([hit[:, 0] | hit[:, 1], hit[:, 2] | hit[:, 3]], axis=1).reshape(-1)
-    return pressures, clamped
+    t = np.asarray(tau, dtype=float).reshape(-1, 2).reshape(-1).tolist()
+    rows, clamped = _pressures(t, float(p_bias_kpa), gains)
+    return np.array(rows).reshape(-1, 4), np.array(clamped, dtype=bool)
 
 
 class _ReferenceModel:
@@ -83,43 +115,56 @@ class _ReferenceModel:
         k = (b / (2.0 * zeta)) ** 2
         self._a = np.array([[-b, -k], [1.0, 0.0]])
         self._bvec = np.array([k, 0.0])
+        self._a00, self._a01, self._b0 = -b, -k, float(self._bvec[0])
         self._dt = -1.0
-        self._ad = np.eye(2)
-        self._bd = np.zeros(2)
-        self.qd_dot = np.zeros(0)
-        self.qd = np.zeros(0)
+        self._ad = (1.0, 0.0, 0.0, 1.0)
+        self._bd = (0.0, 0.0)
+        self.qd_dot: list[float] = []
+        self.qd: list[float] = []
 
-    def start(self, q: np.ndarray) -> None:
-        self.qd = q.copy()
-        self.qd_dot = np.zeros_like(q)
+    def start(self, q: list[float]) -> None:
+        self.qd = list(q)
+        self.qd_dot = [0.0] * len(q)
 
-    def step(self, r: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step(self, r: list[float], dt: float) -> tuple[list[float], list[float], list[float]]:
         if dt != self._dt:  # the loop runs at a fixed rate, so this is computed once
-            self._ad = expm(self._a * dt)
-            self._bd = np.linalg.solve(self._a, (self._ad - np.eye(2)) @ self._bvec)
+            ad = expm(self._a * dt)
+            bd = np.linalg.solve(self._a, (ad - np.eye(2)) @ self._bvec)
+            self._ad = tuple(float(v) for v in ad.reshape(-1))
+            self._bd = (float(bd[0]), float(bd[1]))
             self._dt = dt
-        ad, bd = self._ad, self._bd
-        qd_dot = ad[0, 0] * self.qd_dot + ad[0, 1] * self.qd + bd[0] * r
-        qd = ad[1, 0] * self.qd_dot + ad[1, 1] * self.qd + bd[1] * r
+        ad00, ad01, ad10, ad11 = self._ad
+        bd0, bd1 = self._bd
+        a00, a01, b0 = self._a00, self._a01, self._b0
+        qd_dot = [ad00 * v + ad01 * p + bd0 * ri for v, p, ri in zip(self.qd_dot, self.qd, r)]
+        qd = [ad10 * v + ad11 * p + bd1 * ri for v, p, ri in zip(self.qd_dot, self.qd, r)]
         self.qd_dot, self.qd = qd_dot, qd
-        qd_ddot = self._a[0, 0] * qd_dot + self._a[0, 1] * qd + self._bvec[0] * r
-        return qd.copy(), qd_dot.copy(), qd_ddot
+        qd_ddot = [a00 * v + a01 * p + b0 * ri for v, p, ri in zip(qd_dot, qd, r)]
+        return qd, qd_dot, qd_ddot
 
 
 class JointMrac:
-    """The arm's six coordinates under one adaptive controller; ``step(q, dt)`` once per tick."""
+    """The arm's six coordinates under one adaptive controller; ``step(q, dt)`` once per tick.
+
+    The state is kept in Python floats: six coordinates are too few for numpy to pay
+    for its per-call overhead, and the per-element operations (and the pairwise sum of
+    the regressor product) are numpy's, so the results are the same.
+    """
 
     def __init__(self, gains: MracGains, p_bias_kpa: float) -> None:
         self._g = gains
         self._p_bias = float(p_bias_kpa)
-        self._q_ref = np.array(gains.q_ref, dtype=float)
-        self._gamma = np.array(gains.gamma, dtype=float)
+        self._q_ref = [float(v) for v in gains.q_ref]
+        self._gamma = tuple(float(v) for v in gains.gamma)
         self._ref = _ReferenceModel(gains.tau_ref, gains.zeta_ref)
         self._mode = MracMode.SETTLE
-        self._theta = np.tile(np.array(gains.theta0, dtype=float), (len(self._q_ref), 1))
-        self._q_prev: np.ndarray | None = None
-        self._qdot = np.zeros_like(self._q_ref)
+        self._theta = self._theta0()
+        self._q_prev: list[float] | None = None
+        self._qdot = [0.0] * len(self._q_ref)
         self._steady_s = 0.0
+
+    def _theta0(self) -> list[list[float]]:
+        return [[float(v) for v in self._g.theta0] for _ in self._q_ref]
 
     @property
     def mode(self) -> MracMode:
@@ -128,7 +173,7 @@ class JointMrac:
     @property
     def theta(self) -> np.ndarray:
         """theta_hat, one row [m, b, k, d] per coordinate."""
-        return self._theta.copy()
+        return np.array(self._theta)
 
     @property
     def steady(self) -> bool:
@@ -149,7 +194,7 @@ class JointMrac:
 
     def reset(self) -> None:
         """Forget the learned parameters and restart the reference model from the next q."""
-        self._theta = np.tile(np.array(self._g.theta0, dtype=float), (len(self._q_ref), 1))
+        self._theta = self._theta0()
         self._q_prev = None
         self._steady_s = 0.0
         self._mode = MracMode.SETTLE
@@ -158,39 +203,58 @@ class JointMrac:
         """A new stiffness preset; the joints' dynamics change with it, so settle again afterwards."""
         self._p_bias = float(p_bias_kpa)
 
-    def step(self, q: np.ndarray, dt: float, qdot: np.ndarray | None = None) -> MracOutput:
+    def step(self, q: np.ndarray | Sequence[float], dt: float, qdot: np.ndarray | Sequence[float] | None = None) -> MracOutput:
         """One tick from the measured joint angles (and rates, else differentiated here)."""
         if dt <= 0.0:
             raise ValueError(f"JointMrac.step needs dt > 0, got {dt}")
-        q = np.asarray(q, dtype=float)
-        if q.shape != self._q_ref.shape:
-            raise ValueError(f"JointMrac.step needs {self._q_ref.size} joint coordinates, got shape {q.shape}")
+        n = len(self._q_ref)
+        qv = _coordinates(q, n)
+        if qv is None:
+            raise ValueError(f"JointMrac.step needs {n} joint coordinates, got shape {np.shape(q)}")
         g = self._g
         if self._q_prev is None:
-            self._ref.start(q)
-            self._q_prev = q.copy()
-            self._qdot = np.zeros_like(q)
+            self._ref.start(qv)
+            self._q_prev = qv
+            self._qdot = [0.0] * n
         if qdot is None:
-            alpha = dt / (dt + 1.0 / (2.0 * np.pi * g.rate_cutoff_hz))
-            self._qdot += alpha * ((q - self._q_prev) / dt - self._qdot)
-            qdot = self._qdot
+            alpha = dt / (dt + 1.0 / (2.0 * math.pi * g.rate_cutoff_hz))
+            self._qdot = [d + alpha * ((x - xp) / dt - d) for d, x, xp in zip(self._qdot, qv, self._q_prev)]
+            rates = self._qdot
         else:
-            qdot = np.asarray(qdot, dtype=float)
-        self._q_prev = q.copy()
+            rates = np.broadcast_to(np.asarray(qdot, dtype=float), (n,)).tolist()
+        self._q_prev = qv
 
         q_d, qd_dot, qd_ddot = self._ref.step(self._q_ref, dt)
-        e = q - q_d
-        qr_dot = qd_dot - g.lam * e
-        qr_ddot = qd_ddot - g.lam * (qdot - qd_dot)
-        s = qdot - qr_dot
-        y = np.stack([qr_ddot, qr_dot, q, np.ones_like(q)], axis=1)
-        tau = np.einsum("ij,ij->i", y, self._theta) - g.k_d * s
-        pressures, clamped = torques_to_pressures(tau, self._p_bias, g)
+        lam, k_d = g.lam, g.k_d
+        tau: list[float] = []
+        rows: list[tuple[float, float, float, float]] = []
+        slides: list[float] = []
+        for i in range(n):
+            x, xd = qv[i], rates[i]
+            e = x - q_d[i]
+            qr_dot = qd_dot[i] - lam * e
+            qr_ddot = qd_ddot[i] - lam * (xd - qd_dot[i])
+            s = xd - qr_dot
+            t0, t1, t2, t3 = self._theta[i]
+            tau.append((qr_ddot * t0 + x * t2) + (qr_dot * t1 + 1.0 * t3) - k_d * s)  # numpy's pairwise sum
+            rows.append((qr_ddot, qr_dot, x, 1.0))
+            slides.append(s)
+        pressures, clamped = _pressures(tau, self._p_bias, g)
 
         if self._mode is MracMode.SETTLE:
-            adapt = ~clamped
-            self._theta[adapt] -= dt * self._gamma * y[adapt] * s[adapt, None]
+            gamma = self._gamma
+            for i in range(n):
+                if not clamped[i]:
+                    th, y, s = self._theta[i], rows[i], slides[i]
+                    self._theta[i] = [th[j] - dt * gamma[j] * y[j] * s for j in range(4)]
 
-        still = np.all(np.abs(q - self._q_ref) < g.steady_angle_tol) and np.all(np.abs(qdot) < g.steady_rate_tol)
+        still = all(abs(x - r) < g.steady_angle_tol for x, r in zip(qv, self._q_ref)) and \
+            all(abs(v) < g.steady_rate_tol for v in rates)
         self._steady_s = self._steady_s + dt if still else 0.0
-        return MracOutput(tau, pressures, q_d, self._mode, self.steady)
+        return MracOutput(tuple(tau), pressures, tuple(q_d), self._mode, self.steady)
+
+
+def _coordinates(values: np.ndarray | Sequence[float], n: int) -> list[float] | None:
+    """n floats from a vector of shape (n,), else None."""
+    a = values if type(values) is np.ndarray and values.dtype == np.float64 else np.asarray(values, dtype=float)
+    return a.tolist() if a.shape == (n,) else None
