@@ -609,6 +609,20 @@ def encode(node_id: int, command: Command, firmware: Firmware = FIRMWARE_NEWEST)
     return Frame(arbitration_id(node_id, cmd), _pad(payload) if payload else b"")
 
 
+def input_vel_frame(node_id: int, input_vel: float, input_torque_ff: float = 0.0) -> Frame:
+    """``encode(node_id, SetInputVel(input_vel, input_torque_ff))``, without building the command
+    record: the control tick sends one per velocity axis per tick (every firmware has it)."""
+    return Frame(arbitration_id(node_id, CmdId.SET_INPUT_VEL),
+                 _F32X2.pack(_finite("input_vel", input_vel), _finite("input_torque_ff", input_torque_ff)))
+
+
+def input_pos_frame(node_id: int, input_pos: float, vel_ff: float = 0.0, torque_ff: float = 0.0) -> Frame:
+    """``encode(node_id, SetInputPos(input_pos, vel_ff, torque_ff))``, the position axes' per-tick frame."""
+    return Frame(arbitration_id(node_id, CmdId.SET_INPUT_POS),
+                 _F32_I16X2.pack(_finite("input_pos", input_pos), _scaled_i16("vel_ff", vel_ff, 0.001),
+                                 _scaled_i16("torque_ff", torque_ff, 0.001)))
+
+
 def _need(cmd: CmdId, data: bytes, n: int, what: str = "") -> None:
     if len(data) < n:
         raise ValueError(f"{cmd.name}{what} needs {n} data bytes, frame has {len(data)}")

@@ -164,6 +164,26 @@ def test_commands_refuse_non_finite_and_out_of_range_values() -> None:
         oc.encode(-1, oc.Estop())
 
 
+def test_setpoint_shortcuts_send_what_encode_sends() -> None:
+    """The control tick's setpoint encoders are encode() of the same command, byte for byte."""
+    values = [0.0, -0.0, 1e-9, 0.1, -2.5, 1.234567, 11.0, -12.0, 32.767, -32.768, 3.4e38, 1e-45]
+    for node in (0, 7, oc.NODE_ID_MAX):
+        for a in values:
+            for b in (0.0, 0.25, -1.0005, 12.3456):
+                assert oc.input_vel_frame(node, a, b) == oc.encode(node, oc.SetInputVel(a, b))
+                if abs(b) <= 32.767:
+                    assert oc.input_pos_frame(node, a, b, -b) == oc.encode(node, oc.SetInputPos(a, b, -b))
+    for bad in (math.nan, math.inf, 1e39):
+        with pytest.raises(ValueError, match="input_vel"):
+            oc.input_vel_frame(1, bad)
+        with pytest.raises(ValueError, match="input_pos"):
+            oc.input_pos_frame(1, bad)
+    with pytest.raises(ValueError, match="vel_ff"):
+        oc.input_pos_frame(1, 0.0, vel_ff=40.0)
+    with pytest.raises(ValueError, match="node_id"):
+        oc.input_vel_frame(64, 0.0)
+
+
 def test_frames_are_standard_ids_only() -> None:
     with pytest.raises(ValueError, match="11-bit"):
         Frame(0x800)

@@ -34,6 +34,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import can
 
@@ -62,6 +63,8 @@ _INPUT = {
 }
 #: Frames drained per read() at most, so a babbling bus cannot stall a tick.
 _MAX_DRAIN = 4096
+_STOPPED = AxisSetpoint()
+_NO_DETAILS: Mapping[str, int] = MappingProxyType({})
 
 
 @dataclass
@@ -78,9 +81,12 @@ class _Axis:
     details: dict[str, int] = field(default_factory=dict)
     requested_details: set[CmdId] = field(default_factory=set)
 
-    @property
-    def source(self) -> str:
-        return f"{self.cfg.name} (node {self.cfg.node_id})"
+    def __post_init__(self) -> None:
+        # Fixed by the configuration, looked up on every tick.
+        self.node = self.cfg.node_id
+        self.position = self.cfg.control == "position"
+        self.source = f"{self.cfg.name} (node {self.cfg.node_id})"
+        self.zero_frame = oc.input_vel_frame(self.node, 0.0, 0.0)  # Set_Input_Vel(0, 0): stop, feed the watchdog
 
 
 def to_message(frame: oc.Frame) -> can.Message:
@@ -140,8 +146,8 @@ class OdriveAxes(MotorAxes):
         axes = {}
         for name, ax in self._axes.items():
             axes[name] = AxisFeedback(
-                name, ax.cfg.node_id, ax.state, ax.axis_error, ax.pos, ax.vel,
-                ax.heartbeat_t_ns, ax.encoder_t_ns, dict(ax.details),
+                name, ax.node, ax.state, ax.axis_error, ax.pos, ax.vel,
+                ax.heartbeat_t_ns, ax.encoder_t_ns, dict(ax.details) if ax.details else _NO_DETAILS,
             )
             faults.extend(self._axis_faults(ax, now))
         stats = BusStats(self._rx, self._tx, self._tx_errors, self._ignored)
@@ -326,8 +332,8 @@ class OdriveAxes(MotorAxes):
     def _limit(self, ax: _Axis, sp: AxisSetpoint | None, enabled: bool, faults: list[Fault]) -> tuple[AxisSetpoint, bool]:
         """The setpoint actually sent, and whether a limit changed it."""
         cfg = ax.cfg
-        held = self._commanded.get(cfg.name, AxisSetpoint())
-        position = cfg.control == "position"
+        held = self._commanded.get(cfg.name, _STOPPED)
+        position = ax.position
         if not enabled:
             return AxisSetpoint(0.0, held.pos if position else None), False
         if sp is None:
@@ -353,12 +359,14 @@ class OdriveAxes(MotorAxes):
         return AxisSetpoint(vel, pos), changed
 
     def _setpoint_frame(self, ax: _Axis, sp: AxisSetpoint, enabled: bool) -> oc.Frame:
-        if enabled and ax.cfg.control == "position" and sp.pos is not None:
-            return oc.encode(ax.cfg.node_id, oc.SetInputPos(sp.pos, vel_ff=sp.vel), self._fw)
-        return oc.encode(ax.cfg.node_id, oc.SetInputVel(sp.vel if enabled else 0.0, 0.0), self._fw)
+        if not enabled:
+            return ax.zero_frame
+        if ax.position and sp.pos is not None:
+            return oc.input_pos_frame(ax.node, sp.pos, sp.vel)
+        return oc.input_vel_frame(ax.node, sp.vel, 0.0)
 
     def _zero_frame(self, ax: _Axis) -> oc.Frame:
-        return oc.encode(ax.cfg.node_id, oc.SetInputVel(0.0, 0.0), self._fw)
+        return ax.zero_frame
 
     def _clear(self, axes: list[_Axis]) -> list[Fault]:
         """Clear_Errors to these axes: one frame per board from 0.5.2 (it clears the whole board)."""
@@ -421,13 +429,13 @@ class OdriveAxes(MotorAxes):
             return
         self._rx += 1
         now = self.now()
-        if isinstance(reply, oc.Heartbeat):
+        if type(reply) is oc.EncoderEstimates:  # the cyclic message, most of the traffic
+            ax.pos, ax.vel, ax.encoder_t_ns = reply.pos_estimate, reply.vel_estimate, now
+        elif isinstance(reply, oc.Heartbeat):
             ax.state = int(reply.axis_state)
             ax.axis_error = int(reply.axis_error)
             ax.heartbeat_t_ns = now
             self._ask_details(ax, reply)
-        elif isinstance(reply, oc.EncoderEstimates):
-            ax.pos, ax.vel, ax.encoder_t_ns = reply.pos_estimate, reply.vel_estimate, now
         elif isinstance(reply, oc.MotorErrorReply):
             ax.details["motor"] = int(reply.motor_error)
         elif isinstance(reply, oc.EncoderErrorReply):
