@@ -330,16 +330,18 @@ class GatewayLoop:
     def _log_supervisor(self, decision: Decision, now_ns: int) -> None:
         """Log what changed, not every tick: a transition to another state, a change in the stop
         reasons' codes, and while the base is held a summary every SUMMARY_INTERVAL_S."""
+        moved = False
         for t in decision.transitions:
             if t.source is t.target:
                 continue  # e.g. ESTOP -> ESTOP on each tick's fault: the reasons below say it once
+            moved = True
             level = logging.WARNING if t.target is State.ESTOP else logging.INFO
             self._log.log(level, "supervisor %s -> %s on %s%s", t.source.value, t.target.value, t.event.value,
                           (": " + "; ".join(t.reasons)) if t.reasons else "")
         codes = tuple(dict.fromkeys(r.split(":", 1)[0] for r in decision.stop_reasons))
         state = decision.state
         if codes != self._logged_codes or state is not self._logged_state:
-            if codes and codes != self._logged_codes and state is not State.DISARMED:
+            if codes and codes != self._logged_codes and state is not State.DISARMED and not moved:
                 self._log.log(logging.WARNING if state is State.ESTOP else logging.INFO, "supervisor %s: %s",
                               state.value, "; ".join(decision.stop_reasons[:4]))
             self._logged_codes, self._logged_state, self._held_since_ns = codes, state, now_ns

@@ -326,6 +326,23 @@ def test_estop_stays_latched_until_clear_estop_then_needs_a_fresh_arm(rig):
     rig.run_until(lambda r: r.decision.state.value == "RUNNING")
 
 
+def test_a_held_estop_logs_what_changed_not_every_tick(rig, caplog):
+    """Three seconds in ESTOP (600 ticks) are a handful of lines: the transition, then one summary per 10 s."""
+    rig.start_moving()
+    caplog.clear()
+    with caplog.at_level("INFO", logger="comanip.gateway.loop"):
+        rig.world.extra_force = (200.0, 0.0)
+        _stopped_by(rig, FaultCode.LIMIT_FORCE)
+        rig.tick(600)
+        lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("supervisor")]
+        assert any(x.startswith("supervisor RUNNING -> ESTOP") and "limit_force" in x for x in lines), lines
+        assert not any(x.startswith("supervisor ESTOP -> ESTOP") for x in lines), lines
+        assert len(lines) <= 3, lines
+        rig.tick(int(8 * RATE))  # past the 10 s summary interval: one "ESTOP for N s" line
+    summaries = [r.getMessage() for r in caplog.records if " for " in r.getMessage() and "ESTOP" in r.getMessage()]
+    assert len(summaries) == 1 and "limit_force" in summaries[0], summaries
+
+
 def test_set_condition_is_refused_while_the_base_moves(rig):
     rig.start_moving()
     ack = rig.command("set_condition", {**CONDITION, "name": "other"})
