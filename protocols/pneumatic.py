@@ -23,6 +23,12 @@ counts every rejection by reason. What it accepts, in this order:
 4. whose signing timestamp is newer than the last one from that (link, system,
    component) stream — else ``replay_rejected`` (pymavlink's check).
 
+Frames are built and read here, on pymavlink's generated message classes (their
+layouts, CRC_EXTRA and ids) and pymavlink's signing state, byte for byte what
+pymavlink's own ``pack``/``decode`` produce and accept (tests compare them), without
+its per-frame second CRC and second SHA-256 and its generic parser: the gateway
+sends a command per joint on every tick.
+
 Signing authenticates and blocks replay; it does not encrypt. The key is 32
 bytes shared out of band (a file named in the hardware config) and never sent
 over the link. Signing timestamps are, as the MAVLink spec requires, wall-clock
@@ -32,9 +38,11 @@ units of 10 µs since 2015-01-01; everything else in the messages is monotonic.
 from __future__ import annotations
 
 import hashlib
+import struct
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from protocols import pneumatic_mavlink as mav
 
@@ -45,6 +53,19 @@ KEY_LEN = 32
 _SIGNING_EPOCH_S = 1_420_070_400  # 2015-01-01T00:00:00Z
 _HEADER_LEN = mav.HEADER_LEN_V2
 _SIG_LEN = mav.MAVLINK_SIGNATURE_BLOCK_LEN
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_LINK_AND_TIMESTAMP = struct.Struct("<BQ")  # the first 7 bytes are the signature block's link id + 48-bit time
+#: pymavlink accepts a new stream's first timestamp at most this far (10 µs units: one minute) behind ours.
+_NEW_STREAM_SLACK = 6000 * 1000
+
+
+def _field_slices(kind: type[mav.MAVLink_message]) -> tuple[tuple[int, int], ...]:
+    """(first wire value, count) of each constructor argument, from the generated layout tables."""
+    return tuple((sum(kind.lengths[:order]), kind.lengths[order]) for order in kind.orders)
+
+
+_SLICES = {kind.id: _field_slices(kind) for kind in mav.mavlink_map.values()}
 
 PNEU_MODE_VENT = mav.PNEU_MODE_VENT
 PNEU_MODE_HOLD = mav.PNEU_MODE_HOLD
@@ -116,27 +137,43 @@ class PneumaticCodec:
 
     # ------------------------------------------------------------------- encoding
 
-    def _pack(self, message: mav.MAVLink_message) -> bytes:
-        frame = message.pack(self._mav)
-        self._mav.seq = (self._mav.seq + 1) % 256
+    def _pack(self, kind: type[mav.MAVLink_message], *values: Any) -> bytes:
+        """One MAVLink 2 frame of ``kind`` (signed unless signing was switched off), as pymavlink packs it."""
+        m = self._mav
+        signing = m.signing
+        payload = kind.unpacker.pack(*values)
+        payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 drops trailing zeros, keeps one byte
+        signed = signing.sign_outgoing
+        frame = _HEADER.pack(mav.PROTOCOL_MARKER_V2, len(payload), mav.MAVLINK_IFLAG_SIGNED if signed else 0, 0,
+                             m.seq, m.srcSystem, m.srcComponent, kind.id & 0xFFFF, kind.id >> 16) + payload
+        frame += _CRC.pack(mav.x25crc(frame[1:] + bytes((kind.crc_extra,))).crc)
+        if signed:
+            frame += _LINK_AND_TIMESTAMP.pack(signing.link_id, signing.timestamp)[:7]
+            frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
+            signing.timestamp += 1
+        m.seq = (m.seq + 1) % 256
         self.stats.sent += 1
         return frame
 
     def heartbeat(self, time_ns: int, *, role: int, max_pressure: float, fault_flags: int = 0,
                   num_joints: int = 3, chambers_per_joint: int = 4) -> bytes:
-        return self._pack(mav.MAVLink_pneu_heartbeat_message(
-            time_ns, max_pressure, fault_flags, role, num_joints, chambers_per_joint))
+        return self._pack(mav.MAVLink_pneu_heartbeat_message,
+                          time_ns, max_pressure, fault_flags, role, num_joints, chambers_per_joint)
 
     def pressure_command(self, time_ns: int, command_seq: int, pressure: Sequence[float], *,
                          target_system: int, target_component: int, joint: int, mode: int) -> bytes:
-        return self._pack(mav.MAVLink_pressure_command_message(
-            time_ns, command_seq % 2**32, list(pressure), target_system, target_component, joint, mode))
+        p0, p1, p2, p3 = pressure
+        return self._pack(mav.MAVLink_pressure_command_message, time_ns, command_seq % 2**32, p0, p1, p2, p3,
+                          target_system, target_component, joint, mode)
 
     def pressure_state(self, time_ns: int, last_command_seq: int, pressure: Sequence[float],
                        setpoint: Sequence[float], valve: Sequence[int], *, fault_flags: int, joint: int,
                        mode: int) -> bytes:
-        return self._pack(mav.MAVLink_pressure_state_message(
-            time_ns, last_command_seq % 2**32, list(pressure), list(setpoint), list(valve), fault_flags, joint, mode))
+        p0, p1, p2, p3 = pressure
+        s0, s1, s2, s3 = setpoint
+        v0, v1, v2, v3 = valve
+        return self._pack(mav.MAVLink_pressure_state_message, time_ns, last_command_seq % 2**32, p0, p1, p2, p3,
+                          s0, s1, s2, s3, v0, v1, v2, v3, fault_flags, joint, mode)
 
     # ------------------------------------------------------------------- decoding
 
@@ -185,13 +222,13 @@ class PneumaticCodec:
         if kind is None:
             s.unknown_messages += 1
             return None
+        if not self._fresh(frame):
+            s.replay_rejected += 1  # signature was good: the timestamp went backwards
+            return None
         try:
-            message = self._mav.decode(bytearray(frame))
-        except mav.MAVError as exc:
-            if "signature" in str(exc):
-                s.replay_rejected += 1  # signature was good: the timestamp went backwards
-            else:
-                s.malformed += 1
+            message = self._message(kind, frame, length, incompat)
+        except (struct.error, TypeError, ValueError):
+            s.malformed += 1
             return None
         stream = (frame[5], frame[6])
         last = s._last_seq.get(stream)
@@ -199,4 +236,39 @@ class PneumaticCodec:
             s.seq_gaps += (frame[4] - last - 1) % 256
         s._last_seq[stream] = frame[4]
         s.received += 1
+        return message
+
+    def _fresh(self, frame: bytes) -> bool:
+        """pymavlink's replay rule on a frame whose signature is good: its timestamp must be newer
+        than the last of its (link, system, component) stream; a new stream's may be at most a
+        minute behind ours. Accepting one moves our own signing time up to it."""
+        signing = self._mav.signing
+        timestamp = int.from_bytes(frame[-12:-6], "little")
+        stream_key = (frame[-13], frame[5], frame[6])
+        last = signing.stream_timestamps.get(stream_key)
+        signing.sig_count += 1
+        if (timestamp <= last) if last is not None else (timestamp + _NEW_STREAM_SLACK < signing.timestamp):
+            signing.badsig_count += 1
+            return False
+        signing.stream_timestamps[stream_key] = timestamp
+        signing.goodsig_count += 1
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
+
+    @staticmethod
+    def _message(kind: type[mav.MAVLink_message], frame: bytes, length: int, incompat: int) -> mav.MAVLink_message:
+        """The message object of a verified frame, its fields and bookkeeping as pymavlink's decode sets them."""
+        end = _HEADER_LEN + length
+        payload = frame[_HEADER_LEN:end]
+        size = kind.unpacker.size
+        values = kind.unpacker.unpack(payload[:size] if len(payload) >= size else payload + bytes(size - len(payload)))
+        args = [values[i] if n == 1 or isinstance(values[i], bytes) else list(values[i:i + n]) for i, n in _SLICES[kind.id]]
+        args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
+        message = kind(*args)
+        message._signed = True
+        message._link_id = frame[-13]
+        message._msgbuf = bytearray(frame)
+        message._payload = message._msgbuf[6:end]
+        message._crc = int.from_bytes(frame[end:end + 2], "little")
+        message._header = mav.MAVLink_header(kind.id, incompat, frame[3], length, frame[4], frame[5], frame[6])
         return message

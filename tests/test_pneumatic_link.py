@@ -75,6 +75,57 @@ def test_frame_layout_is_mavlink2_signed() -> None:
     assert link_id == 7 and ts_low | ts_high << 32 == 1000
 
 
+def _pymavlink_frame(codec: pn.PneumaticCodec, message: Any) -> bytes:
+    """What pymavlink's own pack() sends for ``message`` from a copy of ``codec``'s link state."""
+    ref = pn.mav.MAVLink(None, srcSystem=codec.system_id, srcComponent=codec.component_id)
+    ref.seq = codec._mav.seq
+    for name in ("secret_key", "sign_outgoing", "link_id", "timestamp"):
+        setattr(ref.signing, name, getattr(codec._mav.signing, name))
+    return message.pack(ref)
+
+
+@pytest.mark.parametrize("signed", [True, False])
+def test_frames_are_byte_for_byte_pymavlinks(signed: bool) -> None:
+    codec = pn.PneumaticCodec(KEY, 1, 1, link_id=3, initial_timestamp=123_456_789)
+    codec._mav.signing.sign_outgoing = signed
+    for i in range(300):  # past a seq wrap; zeros at the end exercise MAVLink 2's payload truncation
+        p = [150000.0 + i, -0.0, 1e-3 * i, 0.0] if i % 3 else [0.0] * 4
+        cases = [
+            (lambda: codec.pressure_command(10**9 + i, 2**32 + i, p, target_system=2, target_component=1,
+                                            joint=i % 3, mode=i % 3),
+             pn.PressureCommand(10**9 + i, i, p, 2, 1, i % 3, i % 3)),
+            (lambda: codec.pressure_state(i, i, p, p[::-1], [-400, i, 0, 400], fault_flags=i % 64, joint=i % 3, mode=0),
+             pn.PressureState(i, i, p, p[::-1], [-400, i, 0, 400], i % 64, i % 3, 0)),
+            (lambda: codec.heartbeat(i, role=pn.PNEU_ROLE_GATEWAY, max_pressure=2e5, fault_flags=0),
+             pn.PneuHeartbeat(i, 2e5, 0, pn.PNEU_ROLE_GATEWAY, 3, 4)),
+        ]
+        for ours, theirs in cases:
+            expected = _pymavlink_frame(codec, theirs)
+            assert ours() == expected
+
+
+def test_decoded_messages_are_pymavlinks() -> None:
+    tx = pn.PneumaticCodec(KEY, 1, 1, link_id=1)
+    rx = pn.PneumaticCodec(KEY, 2, 1)
+    ref = pn.mav.MAVLink(None, srcSystem=2, srcComponent=1)
+    ref.signing.secret_key, ref.signing.timestamp = KEY, rx._mav.signing.timestamp
+    frames = [tx.pressure_state(7, 9, [1.5e5, 0.0, 2.0, 0.0], [1e5] * 4, [-400, 0, 1, 400], fault_flags=2, joint=1,
+                                mode=pn.PNEU_MODE_TRACK),
+              tx.pressure_command(8, 10, [0.0] * 4, target_system=2, target_component=1, joint=2, mode=0),
+              tx.heartbeat(9, role=pn.PNEU_ROLE_CONTROLLER, max_pressure=2e5)]
+    for frame in frames:
+        [ours] = rx.decode(frame)
+        theirs = ref.decode(bytearray(frame))
+        assert type(ours) is type(theirs) and ours == theirs
+        assert ours.to_dict() == theirs.to_dict()
+        assert (ours.get_seq(), ours.get_srcSystem(), ours.get_srcComponent(), ours.get_signed(), ours.get_link_id(),
+                ours.get_crc(), ours.get_msgbuf(), ours.get_payload()) == \
+               (theirs.get_seq(), theirs.get_srcSystem(), theirs.get_srcComponent(), theirs.get_signed(),
+                theirs.get_link_id(), theirs.get_crc(), theirs.get_msgbuf(), theirs.get_payload())
+    assert rx._mav.signing.stream_timestamps == ref.signing.stream_timestamps
+    assert rx._mav.signing.timestamp == ref.signing.timestamp
+
+
 # ------------------------------------------------------------------------- codec rejects
 
 
