@@ -16,12 +16,13 @@ counts every rejection by reason. What it accepts, in this order:
 2. whose CRC, with the message's CRC_EXTRA, matches — else ``crc_errors``
    (line noise, or a peer built from another version of the XML);
 3. whose signature, the first 6 bytes of SHA-256(key ‖ frame up to the
-   signature), matches — else ``bad_signature``. This is checked *before*
-   pymavlink sees the frame, because pymavlink records a stream's timestamp
+   signature), matches — else ``bad_signature``. This is checked *before* the
+   replay rule, because pymavlink's own decoder records a stream's timestamp
    before it compares signatures, so one forged frame with a far-future
    timestamp could otherwise lock out the genuine sender;
 4. whose signing timestamp is newer than the last one from that (link, system,
-   component) stream — else ``replay_rejected`` (pymavlink's check).
+   component) stream — else ``replay_rejected`` (pymavlink's rule, kept in
+   pymavlink's signing state).
 
 Frames are built and read here, on pymavlink's generated message classes (their
 layouts, CRC_EXTRA and ids) and pymavlink's signing state, byte for byte what
