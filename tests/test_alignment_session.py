@@ -1,7 +1,7 @@
 """Frame alignment end to end: a headset's alignment_points through the real runner and links.
 
-The runner, its HeadsetLink and GatewayLink run in this process on loopback with the small
-simulated gateway (its CMO pose is what the headset sees, as the app does); the headset is
+The runner, its HeadsetLink and GatewayLink run in this process on loopback with the real
+`comanip gateway --sim` as a process (its CMO pose is what the headset sees, as the app does); the headset is
 `HeadsetSim`, in process or as `comanip headset-sim --align`. No assertion is on a duration.
 """
 
@@ -28,8 +28,9 @@ from experiment_server.participants import new_participant_id
 from experiment_server.runner import ALIGNMENT_FILE, NullRecorder, Runner, gateway_tap, headset_tap
 from experiment_server.sessions import create_session, open_db, utc_now
 from experiment_server.study import load_study
-from experiment_server.testing.sim_gateway import SimGateway
+from experiment_server.testing.stack import GatewayProcess
 from protocols.codec import check_payload
+from protocols.headset_rules import ALIGNMENT_NEEDED
 from unity_bridge.config import HeadsetLinkConfig
 from unity_bridge.headset_sim import SIM_ALIGNMENT, HeadsetSim, cmo_corners
 from unity_bridge.server import HeadsetLink
@@ -46,7 +47,7 @@ class Tape(NullRecorder):
     def __init__(self) -> None:
         self.messages: list[tuple[str, str, str, dict[str, Any]]] = []
 
-    def on_message(self, link, direction, message, peer):  # type: ignore[no-untyped-def]
+    def on_message(self, link, direction, message, peer, **when):  # type: ignore[no-untyped-def]
         self.messages.append((link, direction, message.type, message.payload))
 
 
@@ -60,9 +61,9 @@ class Bench:
         pid = new_participant_id()
         self.db.add_participant(pid, study.name, utc_now())
         self.opened = create_session(self.db, data, study, pid)
-        self.gateway = SimGateway().start()
         self.tape = Tape()
         self.link = HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0), tap=headset_tap(self.tape))
+        self.gateway = GatewayProcess(self.link.stream_port, data / "gateway.log")
         gw = GatewayLink("127.0.0.1", self.gateway.command_port, self.gateway.state_port,
                          tap=gateway_tap(self.tape))
         self.runner = Runner(self.opened, self.db, self.link, gw, recorder=self.tape)
@@ -95,8 +96,8 @@ class Bench:
         """Send pairs, wait for the answer to exactly this request, return its payload."""
         before = len(sim.replies)
         assert sim.send_alignment(pairs) is not None
-        reply = self.pump(lambda: next((r for r in sim.replies[before:] if r.type == "alignment_result"), None),
-                          "alignment_result")
+        reply = self.pump(lambda: next((r for r in sim.replies[before:] if r.type == "alignment_result"
+                                        and r.payload["reason"] != ALIGNMENT_NEEDED), None), "alignment_result")
         check_payload("alignment_result", reply.payload)
         return reply.payload
 
@@ -194,7 +195,26 @@ def test_bad_points_are_refused_with_the_reason_and_write_nothing(bench):  # typ
     assert not bench.align(sim, far)["ok"]
     assert bench.file.read_bytes() == kept
     assert len(bench.events("alignment_stored")) == 1
-    assert [ty for _, d, ty, _ in bench.tape.messages if d == "out"].count("alignment_result") == 4
+    answers = [p for _, d, ty, p in bench.tape.messages if d == "out" and ty == "alignment_result"
+               and p["reason"] != ALIGNMENT_NEEDED]
+    assert len(answers) == 4
+
+
+def test_a_headset_that_joins_while_no_alignment_is_stored_is_asked_for_one(bench):  # type: ignore[no-untyped-def]
+    sim = bench.headset()
+    bench.pump(lambda: sim.alignment_requested, "the server's request for an alignment")
+    request = next(r for r in sim.replies if r.type == "alignment_result")
+    check_payload("alignment_result", request.payload)
+    assert request.payload["ok"] is False and request.payload["reason"] == ALIGNMENT_NEEDED
+    assert bench.align(sim, SIM_ALIGNMENT.pairs(corners_seen(sim), noise_m=0.001))["ok"]
+    # Once one is stored, a headset that rejoins is not asked again.
+    sim.alignment_requested = False
+    sim.rejoin()
+    bench.pump(lambda: sim.welcomed and sim.connections == 2, "the rejoin")
+    for _ in range(50):
+        bench.runner.step(2)
+        sim.step(0)
+    assert not sim.alignment_requested
 
 
 def test_comanip_headset_sim_align_sends_the_known_transform(bench):  # type: ignore[no-untyped-def]
@@ -207,8 +227,8 @@ def test_comanip_headset_sim_align_sends_the_known_transform(bench):  # type: ig
         bench.pump(lambda: bench.file.exists() or proc.poll() is not None, "alignment.json from headset-sim")
         assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
         # Let the reply reach the simulator before asking it to leave.
-        bench.pump(lambda: any(ty == "alignment_result" for _, d, ty, _ in bench.tape.messages if d == "out"),
-                   "the reply")
+        bench.pump(lambda: any(ty == "alignment_result" and p["ok"] for _, d, ty, p in bench.tape.messages
+                               if d == "out"), "the reply")
     finally:
         proc.send_signal(signal.SIGTERM)
         end = time.monotonic() + DEADLINE_S

@@ -1,10 +1,11 @@
 """Whole sessions of studies/paper.yaml through `comanip serve` on real sockets.
 
-The server runs as a subprocess, non-interactive, driven by an operator script; the headset is
-`unity_bridge.headset_sim.HeadsetSim` and the robot the simulated gateway of
-`experiment_server/testing/sim_gateway.py` (both in this process, on threads, on random free
-loopback ports). The procedure's waits are scaled down and the simulated participant walks
-fast, so a full 16 x 8 session takes seconds. No assertion is on a duration.
+The server runs as a subprocess, non-interactive, driven by an operator script; the robot is the
+real `comanip gateway --sim` (its own process: the paper's controllers, the safety supervisor, the
+real drivers on simulated hardware, a simulated participant following the streamed goals) and
+the headset `unity_bridge.headset_sim.HeadsetSim` (in this process, on a thread). All three run on
+one simulated clock `SPEED` times faster than real time (`--speed`), so every wait, rate, deadman
+and watchdog keeps its real value in simulated time. No assertion is on a duration.
 """
 
 from __future__ import annotations
@@ -26,14 +27,15 @@ import pytest
 
 from experiment_server.plan import make_plan
 from experiment_server.study import load_study
-from experiment_server.testing.sim_gateway import SimGateway
+from experiment_server.testing.stack import GatewayProcess
+from protocols.timebase import Timebase
 from unity_bridge.headset_sim import HeadsetSim, ScriptedPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "studies" / "paper.yaml"
 AUTO = ROOT / "experiment_server" / "testing" / "auto_operator.yaml"
-TIME_SCALE = "0.004"
-DEADLINE_S = 240  # a hung server fails the test instead of hanging the suite
+SPEED = 10.0  # the whole stack, N times real time on one simulated clock
+DEADLINE_S = 600  # a hung server fails the test instead of hanging the suite
 
 
 def free_port() -> int:
@@ -43,16 +45,14 @@ def free_port() -> int:
 
 
 class Peers:
-    """The simulated gateway and headset, running until `close()`."""
+    """The real simulated gateway (a process) and a simulated headset (a thread), until `close()`."""
 
-    def __init__(self, policy: ScriptedPolicy | None = None, deadman_s: float = 1.0) -> None:
+    def __init__(self, log_dir: Path, policy: ScriptedPolicy | None = None, speed: float = SPEED) -> None:
         self.stream_port, self.request_port = free_port(), free_port()
-        # By default a deadman of 1 s (the real one: 0.2 s), so that a short stall of the server on a
-        # busy test machine does not stop the robot mid-task; the crash test uses the real 0.2 s.
-        self.gateway = SimGateway(headset_stream_port=self.stream_port, speed_mps=40.0, reaction_s=0.01,
-                                  rate_hz=200.0, deadman_s=deadman_s).start()
+        self.speed = speed
+        self.gateway = GatewayProcess(self.stream_port, log_dir / "gateway.log", speed=speed)
         self.headset = HeadsetSim("127.0.0.1", self.stream_port, self.request_port, client_id="headset-1",
-                                  policy=policy or ScriptedPolicy(seed=5))
+                                  policy=policy or ScriptedPolicy(seed=5), clock_ns=Timebase(speed))
         self.headset.connect()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -64,8 +64,7 @@ class Peers:
 
     def serve_args(self) -> list[str]:
         return ["--headset-stream-port", str(self.stream_port), "--headset-request-port", str(self.request_port),
-                "--gateway-command-port", str(self.gateway.command_port),
-                "--gateway-state-port", str(self.gateway.state_port)]
+                *self.gateway.serve_args()]
 
     def close(self) -> None:
         self._stop.set()
@@ -75,11 +74,13 @@ class Peers:
 
 
 @pytest.fixture()
-def peers():
+def peers(tmp_path):
     made: list[Peers] = []
 
-    def make(policy: ScriptedPolicy | None = None, deadman_s: float = 1.0) -> Peers:
-        made.append(Peers(policy, deadman_s))
+    def make(policy: ScriptedPolicy | None = None, speed: float = SPEED) -> Peers:
+        folder = tmp_path / f"peers-{len(made)}"
+        folder.mkdir()
+        made.append(Peers(folder, policy, speed))
         return made[-1]
     yield make
     for p in made:
@@ -95,7 +96,7 @@ def new_session(data: Path) -> tuple[str, str]:
     p = comanip("participant", "new", "--study", PAPER, "--data", data)
     assert p.returncode == 0, p.stderr
     pid = p.stdout.split()[0]
-    p = comanip("session", "new", "--study", PAPER, "--data", data, "--participant", pid, "--time-scale", TIME_SCALE)
+    p = comanip("session", "new", "--study", PAPER, "--data", data, "--participant", pid)
     assert p.returncode == 0, p.stderr
     return pid, p.stdout.strip()
 
@@ -224,9 +225,14 @@ def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
     assert len(strength) == 1 and 1 <= strength[0][0] <= 5
     actions = db_rows(data, "SELECT action, ok FROM operator_actions WHERE session_id = ?", sid)
     assert ("pause", 1) in actions and ("resume", 1) in actions and ("note", 1) in actions
-    # the gateway was commanded with a condition for the familiarization and each set
-    applied = [c for c, ok, _ in p.gateway.commands if c == "set_condition" and ok]
-    assert len(applied) == 17
+    # the gateway was commanded with a condition for the familiarization and each set, and the
+    # session ran through without a stop of the robot
+    applied = [c for c in p.gateway.commands if c.name == "set_condition" and c.ok]
+    assert len(applied) == 17, p.gateway.tail()
+    assert p.gateway.stops() == [], p.gateway.stops()
+    # the simulated robot really carried the CMO about a metre (or 1.41 m) in every completed task
+    moved = db_rows(data, "SELECT path_length_m FROM trials WHERE session_id = ? AND status = 'completed'", sid)
+    assert len(moved) == 128 and all(m[0] > 0.5 for m in moved)
     # the headset saw goals, the live CMO and the session states
     assert p.headset.stream_counts["task_goal"] >= 128 and p.headset.stream_counts["cmo_pose"] > 128
     assert p.headset.latest["session_state"].message.payload["state"] == "ended"
@@ -237,7 +243,7 @@ def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
 def test_sigkill_at_any_point_then_resume_loses_nothing_and_counts_nothing_twice(tmp_path, peers):
     data = tmp_path / "data"
     pid, sid = new_session(data)
-    p = peers(ScriptedPolicy(seed=2, answer_delay_s=0.15), deadman_s=0.2)
+    p = peers(ScriptedPolicy(seed=2, answer_delay_s=0.15))
     script = tmp_path / "script.yaml"
     auto = AUTO.read_text()
     slow_return = auto.replace("- {when: {state: support_return}, do: confirm_support_returned}",
@@ -245,41 +251,38 @@ def test_sigkill_at_any_point_then_resume_loses_nothing_and_counts_nothing_twice
     assert slow_return != auto
     script.write_text(slow_return, encoding="utf-8")
     log = tmp_path / "serve.log"
+    clock = Timebase(SPEED)  # the run's clock: the server's go_ns are on it
 
     def state() -> tuple[str, int, int]:
         return session_state(data, sid)
 
+    def just_went(min_done: int) -> Callable[[], bool]:
+        """A task whose `go` was given under 1 simulated second ago: surely still running at the kill
+        (the fastest simulated participant needs several seconds for a 1 m task)."""
+        def cond() -> bool:
+            st, _, done = state()
+            rows = db_rows(data, "SELECT go_ns FROM trials WHERE session_id = ? AND status = 'running' "
+                                 "AND go_ns IS NOT NULL", sid)
+            return st == "task_go" and done >= min_done and bool(rows) and clock.now_ns() - rows[0][0] < 1e9
+        return cond
+
     kill_points: list[tuple[str, Callable[[], bool]]] = [
         ("during start-up", lambda: True),
-        ("during a running task", lambda: state()[0] == "task_go" and state()[2] >= 3),
+        ("during a running task", just_went(3)),
         ("while waiting for the support to be returned", lambda: state()[0] == "support_return"),
         ("during the TLX", lambda: state()[0] == "tlx" and state()[2] >= 16),
         ("in the pause between tasks", lambda: state()[0] == "task_pause" and state()[2] >= 40),
-        ("during a running task, later", lambda: state()[0] == "task_go" and state()[2] >= 90),
+        ("during a running task, later", just_went(90)),
         ("during the post-study survey", lambda: state()[0] == "post_survey"),
     ]
-    def running_attempt() -> list[tuple]:
-        return db_rows(data, "SELECT trial_id FROM trials WHERE session_id = ? AND status = 'running'", sid)
 
     seen_restarts = 0
     for what, cond in kill_points:
         proc = start_server(data, sid, script, p, log, "--no-record")
-        if "running task" in what:
-            # Freeze the simulated participant so the task is surely still running at the kill.
-            while True:
-                wait_for(data, proc, cond, what)
-                p.gateway.hold = True
-                held = running_attempt()
-                time.sleep(0.05)
-                if held and running_attempt() == held:
-                    break
-                p.gateway.hold = False
-        else:
-            wait_for(data, proc, cond, what)
+        wait_for(data, proc, cond, what)
         before = state()
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
-        p.gateway.hold = False
         after = state()
         assert after[1] >= before[1] and after[2] >= before[2]  # what was committed stays
         seen_restarts += 1
@@ -294,8 +297,10 @@ def test_sigkill_at_any_point_then_resume_loses_nothing_and_counts_nothing_twice
     resumes = db_rows(data, "SELECT COUNT(*) FROM operator_actions WHERE session_id = ? AND action = 'resume' "
                             "AND ok = 1", sid)[0][0]
     assert resumes >= restarts - 1
-    # and the robot stopped each time: the gateway's deadman latched ESTOP, the operator cleared it
-    assert ("clear_estop", True, "") in p.gateway.commands
+    # and the robot stopped each time (the killed server's link closed: server_lost latched ESTOP),
+    # and the operator cleared it
+    assert any("server_lost" in line for line in p.gateway.stops()), p.gateway.tail()
+    assert any(c.name == "clear_estop" and c.ok for c in p.gateway.commands), p.gateway.tail()
 
 
 def test_a_bad_operator_script_changes_nothing(tmp_path, peers):
@@ -354,15 +359,15 @@ def in_process_runner(tmp_path, recorder=None):  # type: ignore[no-untyped-def]
     from unity_bridge.config import HeadsetLinkConfig
     from unity_bridge.server import HeadsetLink
 
-    study = load_study(PAPER).scaled(float(TIME_SCALE))
+    study = load_study(PAPER)
     db = open_db(tmp_path)
     db.bind_study(study.name)
     pid = new_participant_id()
     db.add_participant(pid, study.name, utc_now())
     opened = create_session(db, tmp_path, study, pid)
-    gw = SimGateway().start()
     recorder = recorder or NullRecorder()
     headset = HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0), tap=headset_tap(recorder))
+    gw = GatewayProcess(headset.stream_port, tmp_path / "gateway.log")  # real time: the runner's default clock
     link = GatewayLink("127.0.0.1", gw.command_port, gw.state_port, tap=gateway_tap(recorder))
     return study, db, opened, gw, Runner(opened, db, headset, link, recorder=recorder)
 
@@ -391,7 +396,19 @@ def test_interactive_console_takes_commands_and_typed_answers(tmp_path):
 
     from experiment_server.console import InteractiveConsole, run_session
 
-    study, db, opened, gw, runner = in_process_runner(tmp_path)
+    from experiment_server.runner import NullRecorder
+
+    class Sent(NullRecorder):
+        """The gateway commands the runner put on its link."""
+
+        commands: list[str] = []
+
+        def on_message(self, link, direction, message, peer, **when):  # type: ignore[no-untyped-def]
+            if link == "gateway" and message.type == "gateway_command":
+                self.commands.append(message.payload["command"])
+
+    sent = Sent()
+    study, db, opened, gw, runner = in_process_runner(tmp_path, sent)
     typed = ["consent", "fly away", "survey", "9", *["3"] * len(study.pre.items), "note the participant is ready",
              "gateway arm", "status", "quit"]
     out: list[str] = []
@@ -409,7 +426,7 @@ def test_interactive_console_takes_commands_and_typed_answers(tmp_path):
     actions = [tuple(r) for r in db.query("SELECT action, ok FROM operator_actions WHERE session_id = ?",
                                           (opened.session_id,))]
     assert actions == [("consent", 1), ("note", 1), ("gateway", 1)]
-    assert ("arm", True, "") in gw.commands
+    assert "arm" in sent.commands  # the console's `gateway arm` went to the gateway
     assert db.session(opened.session_id).state in ("familiarization_setup", "familiarization")
     db.close()
 
@@ -438,58 +455,3 @@ def test_console_tlx_form_checks_each_value_before_sending():
     text = "\n".join(out)
     assert "'52' is not one of 0..100 in steps of 5" in text and "'105' is not one of" in text
     assert "'3' is not one of 1..2" in text
-
-
-def _mini_study(path: Path) -> Path:
-    """The paper's study reduced to one set of two tasks (t_x+, t_x-) for a real-time gateway."""
-    text = PAPER.read_text(encoding="utf-8")
-    start, end = text.index("task_sets:\n"), text.index("# Where the workspace centre")
-    text = text[:start] + ("task_sets:\n  name: two\n  tasks:\n    - {name: t_x+, dx: 1, dy: 0}\n"
-                           "    - {name: t_x-, dx: -1, dy: 0}\n  workspace: {half_extent_x: 1, half_extent_y: 1}\n"
-                           "  end_at_start: true\n\n") + text[end:]
-    text = text.replace("sets_per_participant: 16", "sets_per_participant: 1")
-    i = text.index("condition_order:\n")
-    j = text.index("]", text.index("  sets: [", i)) + 1
-    path.write_text(text[:i] + "condition_order:\n  scheme: fixed\n  sets: [B]" + text[j:], encoding="utf-8")
-    return path
-
-
-@pytest.mark.skipif(os.environ.get("COMANIP_TEST_REAL_GATEWAY") != "1",
-                    reason="opt-in (COMANIP_TEST_REAL_GATEWAY=1): `comanip gateway --sim` runs in real time and its "
-                           "simulated ODrives fault (watchdog, stale encoders) when the PC is starved of CPU")
-def test_a_session_against_the_real_gateway_in_simulation(tmp_path):
-    """`comanip gateway --sim` (the paper's controllers on the simulated robot, in real time)."""
-    study = _mini_study(tmp_path / "mini.yaml")
-    hs, hr = free_port(), free_port()
-    gateway = subprocess.Popen([sys.executable, "-m", "comanip", "gateway", "--sim", "--command-port", "0",
-                                "--state-port", "0", "--goal-from", f"tcp://127.0.0.1:{hs}"],
-                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT)
-    headset = HeadsetSim("127.0.0.1", hs, hr, client_id="headset-1", policy=ScriptedPolicy(seed=1))
-    stop = threading.Event()
-    thread = threading.Thread(target=lambda: [headset.step(5) for _ in iter(stop.is_set, True)], daemon=True)
-    try:
-        line = gateway.stdout.readline()  # "gateway: command tcp://127.0.0.1:P state tcp://127.0.0.1:Q ..."
-        ports = [int(w.rsplit(":", 1)[1]) for w in line.split() if w.startswith("tcp://")]
-        assert len(ports) == 2, line
-        headset.connect()
-        thread.start()
-        data = tmp_path / "data"
-        run = comanip("serve", "--study", study, "--data", data, "--time-scale", "0.1", "--script", AUTO,
-                      "--headset-stream-port", hs, "--headset-request-port", hr, "--gateway-command-port", ports[0],
-                      "--gateway-state-port", ports[1], "--no-record", timeout=120)
-        assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
-        status = db_rows(data, "SELECT status FROM sessions")
-        assert status == [("completed",)]
-        trials = db_rows(data, "SELECT task, status, completed_ns - go_ns, path_length_m FROM trials ORDER BY trial_id")
-        done = [t for t in trials if t[1] == "completed"]
-        plan = json.loads(db_rows(data, "SELECT plan FROM sessions")[0][0])
-        assert [t[0] for t in done] == [t["task"] for t in plan["sets"][0]["tasks"]]
-        assert all(t[2] > 0 and t[3] > 0.5 for t in done)  # the simulated robot really carried the CMO ~1 m
-        assert db_rows(data, "SELECT COUNT(*) FROM tlx")[0][0] == 1
-    finally:
-        stop.set()
-        if thread.is_alive():
-            thread.join(timeout=5)
-        headset.close(goodbye=False)
-        gateway.send_signal(signal.SIGTERM)
-        gateway.wait(timeout=30)
