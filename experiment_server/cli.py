@@ -87,7 +87,6 @@ def _serve_options(p: argparse.ArgumentParser, *, session_positional: bool) -> N
         who.add_argument("--session", help="run (resume) this existing session")
         who.add_argument("--participant", help="start a new session for this participant")
     _data_option(p)
-    p.add_argument("--time-scale", type=float, help="multiply the procedure's waits (new sessions; default 1)")
     p.add_argument("--speed", type=float, default=1.0,
                    help="run on a simulated clock N times faster than real time, with the gateway --sim and "
                         "headset-sim given the same --speed (every wait, rate and timeout scales alike)")
@@ -205,10 +204,9 @@ def _export(args: argparse.Namespace) -> int:
 def _open_for_serving(args: argparse.Namespace, db: Any, study: Any) -> OpenSession:
     session_id = getattr(args, "session", None)
     if session_id:
-        return open_session(db, args.data, session_id, study=study, time_scale=args.time_scale)
+        return open_session(db, args.data, session_id, study=study)
     if study is None:
         raise CliError("give --study FILE for a new session, or --session ID to resume one")
-    study = study.scaled(args.time_scale or 1.0)
     if args.participant:
         pid = check_participant_id(args.participant)
     else:
@@ -261,7 +259,8 @@ def _serve(args: argparse.Namespace) -> int:
     hosts = {"experiment_server": os.environ.get("COMANIP_HOST_NAME", socket.gethostname()),
              "headset_link": f"{args.host}:{args.headset_stream_port}",
              "gateway": f"{args.gateway}:{args.gateway_command_port}"}
-    recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live, hosts=hosts)
+    recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live, hosts=hosts,
+                                                               speed=timebase.speed)
     try:
         headset = HeadsetLink(link_config, tap=headset_tap(recorder), clock_ns=timebase)
     except (ConfigError, OSError) as exc:
@@ -300,7 +299,7 @@ def _loopback(host: str) -> bool:
     return is_loopback_host(host)
 
 
-def _recorder(session: OpenSession, *, live: bool, hosts: dict[str, str]) -> Any:
+def _recorder(session: OpenSession, *, live: bool, hosts: dict[str, str], speed: float) -> Any:
     """The MCAP + rerun recorder (experiment_server.recording) behind the runner's hooks.
 
     A resumed session's earlier recording is salvaged and merged, never overwritten.
@@ -311,4 +310,4 @@ def _recorder(session: OpenSession, *, live: bool, hosts: dict[str, str]) -> Any
     if not study_copy.exists():
         study_copy.write_text(session.row.study_text, encoding="utf-8")
     return FolderRecorder(session, study_path=study_copy, live=live, hosts=hosts,
-                          manifest_extra={"time_scale": session.row.time_scale})
+                          manifest_extra={"time_scale": session.row.time_scale, "speed": speed})
