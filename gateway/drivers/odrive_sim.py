@@ -32,12 +32,14 @@ By default a thread runs the nodes on the real clock; ``start(threaded=False)`` 
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from gateway.drivers.base import Clock, SimulatedDevice, Status
 from gateway.drivers.config import OdriveConfig
@@ -48,6 +50,47 @@ from protocols.odrive_can import AxisError, AxisState, ControlMode, Firmware, In
 COUNTS_PER_TURN = 8192  # a CUI AMT102-style encoder at its default CPR
 CALIBRATION_S = 0.2  # how long a requested calibration state lasts before IDLE
 BUS_VOLTAGE = 24.0
+
+
+class SimulatorBus(VirtualBus):
+    """python-can's ``virtual`` bus, as the simulated nodes' end of the channel.
+
+    Unchanged semantics (same channel registry and queues, every other end of the channel
+    gets its own copy of each frame, stamped and marked received as ``VirtualBus.send``
+    does); the copy is built field by field instead of by ``copy.deepcopy``, which cost
+    more than the rest of a simulated node's pass. ``pending()`` takes every frame queued
+    for this end, as ``recv(timeout=0)`` until None would (this end sets no filters).
+    """
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        data = msg.data
+        all_sent = True
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            copy = can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                               is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
+                               channel=self.channel_id, dlc=msg.dlc, data=bytearray(data), is_fd=msg.is_fd,
+                               is_rx=bus_queue is not self.queue, bitrate_switch=msg.bitrate_switch,
+                               error_state_indicator=msg.error_state_indicator)
+            try:
+                bus_queue.put(copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+    def pending(self) -> list[can.Message]:
+        self._check_if_open()
+        out: list[can.Message] = []
+        get = self.queue.get_nowait
+        try:
+            while True:
+                out.append(get())
+        except queue.Empty:
+            return out
 
 
 @dataclass(frozen=True)
@@ -141,8 +184,10 @@ class OdriveSimulator(SimulatedDevice):
             self._nodes[node.node_id] = node
         self._lock = threading.Lock()
         super().__init__()
-        self._bus: can.BusABC | None = None
+        self._bus: SimulatorBus | None = None
         self._last_step_ns = 0
+        self._next_due_ns = 0  # the earliest cyclic frame of any node
+        self._touched = False  # a test hook changed a node since the last pass
 
     @classmethod
     def from_config(cls, config: OdriveConfig, channel: str | None = None, **kwargs) -> OdriveSimulator:
@@ -165,7 +210,7 @@ class OdriveSimulator(SimulatedDevice):
         """Open the bus and boot the nodes; ``threaded=False`` leaves the stepping to ``step_to``."""
         if self._bus is not None:
             return self
-        self._bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
+        self._bus = SimulatorBus(channel=self.channel, receive_own_messages=False)
         now = self._clock()
         self._last_step_ns = now
         with self._lock:
@@ -173,6 +218,7 @@ class OdriveSimulator(SimulatedDevice):
                 node.last_feed_ns = now  # apply_config() feeds the watchdog at boot
                 node.next_heartbeat_ns = now + (i * self._hb_ns) // max(1, len(self._nodes))
                 node.next_encoder_ns = now + (i * self._enc_ns) // max(1, len(self._nodes))
+            self._update_next_due()
         self._launch(threaded, f"odrive-sim-{self.channel}")
         return self
 
@@ -187,6 +233,11 @@ class OdriveSimulator(SimulatedDevice):
         with self._lock:
             return {n: node.snapshot() for n, node in self._nodes.items()}
 
+    def motion(self) -> dict[int, tuple[float, float]]:
+        """Every axis's (pos, vel) in turns and turns/s: what the plant reads each step, without a snapshot's copy."""
+        with self._lock:
+            return {n: (node.pos, node.vel) for n, node in self._nodes.items()}
+
     def axis(self, node_id: int) -> SimAxisState:
         with self._lock:
             return self._nodes[node_id].snapshot()
@@ -197,6 +248,7 @@ class OdriveSimulator(SimulatedDevice):
             node = self._nodes[node_id]
             node.axis_error |= axis_error
             node.motor_error |= motor_error
+            self._touched = True
 
     def set_powered(self, node_id: int, powered: bool) -> None:
         """Cut a node off the bus (False: silent and deaf) or bring it back."""
@@ -205,25 +257,32 @@ class OdriveSimulator(SimulatedDevice):
             node.powered = powered
             if powered:
                 node.last_feed_ns = self._clock()
+            self._touched = True
 
     # ------------------------------------------------------------------ thread
 
     def step_to(self, now: int) -> None:
-        """One pass at time ``now``: take the host's frames, move the motors, send what is due."""
+        """One pass at time ``now``: take the host's frames, move the motors, send what is due.
+
+        A second pass at the same instant with nothing received and no test hook in between
+        would change nothing (no time to move, nothing due), so it is skipped.
+        """
         bus = self._bus
         if bus is None:
             return
-        msg = bus.recv(timeout=0.0)
-        while msg is not None:
+        received = bus.pending()
+        for msg in received:
             self._receive(bus, msg, now)
-            msg = bus.recv(timeout=0.0)
+        if not received and now == self._last_step_ns and not self._touched:
+            return
         with self._lock:
+            self._touched = False
             self._step(now)
-            out = self._cyclic(now)
+            out = self._cyclic(now) if now >= self._next_due_ns else []
         for frame in out:
             bus.send(to_message(frame))
 
-    def _receive(self, bus: can.BusABC, msg: can.Message, now: int) -> None:
+    def _receive(self, bus: SimulatorBus, msg: can.Message, now: int) -> None:
         with self._lock:
             replies = self._handle(msg, now)
         for frame in replies:
@@ -235,8 +294,7 @@ class OdriveSimulator(SimulatedDevice):
         while not self._stop.is_set():
             self.step_to(self._clock())
             with self._lock:
-                wake = min([n.next_heartbeat_ns for n in self._nodes.values()]
-                           + ([n.next_encoder_ns for n in self._nodes.values()] if self._enc_ns else []))
+                wake = self._next_due_ns
             msg = bus.recv(timeout=min(max(0.0, (wake - self._clock()) / 1e9), 0.002))
             if msg is not None:  # answer at once; the next pass takes the rest
                 self._receive(bus, msg, self._clock())
@@ -252,7 +310,14 @@ class OdriveSimulator(SimulatedDevice):
                 node.next_encoder_ns = _next(node.next_encoder_ns, self._enc_ns, now)
                 if node.powered:
                     frames.append(oc.encode_reply(node.node_id, oc.EncoderEstimates(node.pos, node.vel), self.firmware))
+        self._update_next_due()
         return frames
+
+    def _update_next_due(self) -> None:
+        """The earliest cyclic frame of any node: before it, a pass has nothing to send."""
+        nodes = self._nodes.values()
+        due = min(n.next_heartbeat_ns for n in nodes)
+        self._next_due_ns = min(due, min(n.next_encoder_ns for n in nodes)) if self._enc_ns else due
 
     def _heartbeat(self, node: _Node) -> oc.Frame:
         hb = oc.Heartbeat(
@@ -268,26 +333,30 @@ class OdriveSimulator(SimulatedDevice):
     def _step(self, now: int) -> None:
         dt = max(0.0, (now - self._last_step_ns) / 1e9)
         self._last_step_ns = now
+        ramp_step, accel_step = self._vel_ramp_rate * dt, self._accel_limit * dt
+        watchdog_ns = self._watchdog_ns
+        idle, closed_loop = AxisState.IDLE, AxisState.CLOSED_LOOP_CONTROL
         for node in self._nodes.values():
             if not node.powered:
-                node.vel = _toward(node.vel, 0.0, self._vel_ramp_rate * dt)
+                node.vel = _toward(node.vel, 0.0, ramp_step)
                 node.pos += node.vel * dt
                 continue
-            if self._watchdog_ns is not None and now - node.last_feed_ns > self._watchdog_ns:
+            if watchdog_ns is not None and now - node.last_feed_ns > watchdog_ns:
                 node.axis_error |= AxisError.WATCHDOG_TIMER_EXPIRED
-            if node.axis_error and node.state is not AxisState.IDLE:
-                node.state = AxisState.IDLE
-            if node.state not in (AxisState.IDLE, AxisState.CLOSED_LOOP_CONTROL) and now >= node.state_until_ns:
-                node.state = AxisState.IDLE
-            if node.state is AxisState.CLOSED_LOOP_CONTROL:
+            state = node.state
+            if state is not idle and node.axis_error:
+                state = node.state = idle
+            if state is not idle and state is not closed_loop and now >= node.state_until_ns:
+                state = node.state = idle
+            if state is closed_loop:
                 target = self._target_velocity(node)
                 if node.control_mode is ControlMode.VELOCITY_CONTROL and node.input_mode is InputMode.VEL_RAMP:
-                    rate = self._vel_ramp_rate
+                    step = ramp_step
                 else:
-                    rate = self._accel_limit
-                node.vel = _toward(node.vel, target, rate * dt)
+                    step = accel_step
+                node.vel = _toward(node.vel, target, step)
             else:  # disarmed: the wheel coasts down
-                node.vel = _toward(node.vel, 0.0, self._vel_ramp_rate * dt)
+                node.vel = _toward(node.vel, 0.0, ramp_step)
             node.pos += node.vel * dt
 
     def _target_velocity(self, node: _Node) -> float:
@@ -444,4 +513,4 @@ class SimulatedOdriveAxes(OdriveAxes):
             self.simulator.stop()
 
 
-__all__ = ["OdriveSimulator", "SimAxisState", "SimulatedOdriveAxes"]
+__all__ = ["OdriveSimulator", "SimAxisState", "SimulatedOdriveAxes", "SimulatorBus"]

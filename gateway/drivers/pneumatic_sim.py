@@ -103,6 +103,11 @@ class PressureControllerSim(SimulatedDevice):
         with self._lock:
             return [tuple(p) for p in self._p]
 
+    def mean_pressure_pa(self) -> float:
+        """Mean over every chamber (the arm's bias pressure, which sets its stiffness)."""
+        with self._lock:
+            return sum(p for joint in self._p for p in joint) / (4 * self._n)
+
     def modes(self) -> list[int]:
         with self._lock:
             return list(self._mode)

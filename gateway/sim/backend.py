@@ -31,6 +31,7 @@ while a paced loop runs late, and so must these.
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -50,11 +51,11 @@ from gateway.drivers.odrive_sim import OdriveSimulator
 from gateway.drivers.pneumatic import MavlinkPressureLink
 from gateway.drivers.pneumatic_sim import PressureControllerSim
 from gateway.drivers.poses import SimulatedPoseSource
-from gateway.kinematics.frames import Pose, Twist2D, tracker_pose_from_body
+from gateway.kinematics.frames import Pose, Twist2D
 from gateway.kinematics.swerve import forward_kinematics, steer_angle_from_turns, wheel_speed_from_turns
 from gateway.loop import Devices, LoopConfig, Wiring
 from gateway.sim.leader import LeaderAction, SimulatedLeader
-from gateway.sim.plant import PlanarPlant, PlantState
+from gateway.sim.plant import PlanarPlant, PlantState, RigidPose
 from protocols import netft as rdt
 from protocols import odrive_can as oc
 from protocols import pneumatic as pn
@@ -243,6 +244,9 @@ class SimWorld:
     _module_nodes: list[tuple[Any, int, int]] = field(default_factory=list)
     _action: LeaderAction | None = None
     goal: Pose | None = None
+    _twist_key: tuple[float, ...] = ()
+    _twist: Twist2D = field(default_factory=Twist2D)
+    _preset_for: tuple[float, StiffnessPreset | None] = (math.nan, None)
 
     def step(self, now_ns: int) -> None:
         """Advance the simulated world to `now_ns` (a no-op if time has not moved)."""
@@ -250,15 +254,15 @@ class SimWorld:
             hook(now_ns)
         self.odrive.step_to(now_ns)
         if self.pressure is not None:
-            chambers = [p for joint in self.pressure.pressures() for p in joint]
-            preset = self.stiffness_from_pressure(sum(chambers) / len(chambers) / 1000.0)
+            preset = self.stiffness_from_pressure(self.pressure.mean_pressure_pa() / 1000.0)
             if preset is not self.plant.preset:
                 self.plant.set_stiffness(preset)
         if self._last_ns is not None and now_ns > self._last_ns:
             dt = (now_ns - self._last_ns) / 1e9
             self.goal = self.goal_source(now_ns)
             st = self.plant.state
-            self._action = self.leader.step(self.goal, st.cmo_pose, st.cmo_velocity, now_ns, dt)
+            cmo = st.cmo_rigid
+            self._action = self.leader.act(self.goal, cmo.position[0], cmo.position[1], cmo.yaw, st.cmo_velocity, now_ns, dt)
             force = (self._action.force[0] + self.extra_force[0], self._action.force[1] + self.extra_force[1])
             self.plant.step(self._base_twist(), force, self._action.torque, dt)
         self._last_ns = now_ns if self._last_ns is None else max(self._last_ns, now_ns)
@@ -289,10 +293,13 @@ class SimWorld:
         if not self._module_nodes:
             node = {(a.module, a.role): a.node_id for a in self.config.odrive.axes}
             self._module_nodes = [(m, node[(m.name, "wheel")], node[(m.name, "steer")]) for m in geom.modules]
-        axes = self.odrive.snapshot()
-        angles = [steer_angle_from_turns(axes[steer].pos, m, geom) for m, _, steer in self._module_nodes]
-        speeds = [wheel_speed_from_turns(axes[wheel].vel, m, geom) for m, wheel, _ in self._module_nodes]
-        return forward_kinematics(angles, speeds, geom)
+        motion = self.odrive.motion()
+        angles = [steer_angle_from_turns(motion[steer][0], m, geom) for m, _, steer in self._module_nodes]
+        speeds = [wheel_speed_from_turns(motion[wheel][1], m, geom) for m, wheel, _ in self._module_nodes]
+        key = (*angles, *speeds)
+        if key != self._twist_key:  # a base at rest (or cruising) gives the same twist tick after tick
+            self._twist_key, self._twist = key, forward_kinematics(angles, speeds, geom)
+        return self._twist
 
     # -- sensor feeds (the plant seen through each device) --------------------------------
     def handle_wrench(self, share: float) -> Callable[[int], Sequence[float]]:
@@ -300,18 +307,19 @@ class SimWorld:
         def source(_t_ns: int) -> Sequence[float]:
             st = self.plant.state
             fx, fy = st.human_force
-            local = st.cmo_pose.rotation.T @ np.array([fx, fy, 0.0])
-            return (share * local[0], share * local[1], share * local[2], 0.0, 0.0, share * st.human_torque)
+            lx, ly, lz = st.cmo_rigid.rotate_into(fx, fy, 0.0)
+            return (share * lx, share * ly, share * lz, 0.0, 0.0, share * st.human_torque)
         return source
 
     def robot_wrench(self, _t_ns: int) -> Sequence[float]:
         st = self.plant.state
-        local = st.cmo_pose.rotation.T @ np.array([st.arm_force[0], st.arm_force[1], 0.0])
-        return (float(local[0]), float(local[1]), float(local[2]), 0.0, 0.0, 0.0)
+        return (*st.cmo_rigid.rotate_into(st.arm_force[0], st.arm_force[1], 0.0), 0.0, 0.0, 0.0)
 
     def stiffness_from_pressure(self, mean_kpa: float) -> StiffnessPreset:
         """The arm's stiffness follows its bias pressure: the nearest preset to the mean chamber pressure."""
-        return min(STIFFNESS_PRESETS.values(), key=lambda p: abs(p.p_bias_kpa - mean_kpa))
+        if mean_kpa != self._preset_for[0]:  # settled chambers hold their pressure exactly
+            self._preset_for = (mean_kpa, min(STIFFNESS_PRESETS.values(), key=lambda p: abs(p.p_bias_kpa - mean_kpa)))
+        return self._preset_for[1]  # type: ignore[return-value]
 
     def close(self) -> None:
         if self.capture is not None:
@@ -381,24 +389,27 @@ class _TrackerFeed:
         self._period_ns = int(1e9 / joint_tracker_hz)
         self._next_ns = 0
         self._latest: dict[str, Pose] = {}
+        self._cmo_trackers = (("cmo_left", RigidPose((0.0, 0.2, 0.05), (0.0, 0.0, 0.0, 1.0))),
+                              ("cmo_right", RigidPose((0.0, -0.2, 0.05), (0.0, 0.0, 0.0, 1.0))))
 
     def update(self, now_ns: int) -> None:
         w = self._world
+        cfg = w.loop_config
         st = w.plant.state
-        offsets = w.loop_config.trackers
-        out = {
-            w.loop_config.base_tracker: tracker_pose_from_body(st.base_pose, offsets.base),
-            w.loop_config.ee_tracker: tracker_pose_from_body(st.ee_pose, offsets.end_effector),
-            "cmo_left": st.cmo_pose * Pose(np.array([0.0, 0.2, 0.05]), np.array([0.0, 0.0, 0.0, 1.0])),
-            "cmo_right": st.cmo_pose * Pose(np.array([0.0, -0.2, 0.05]), np.array([0.0, 0.0, 0.0, 1.0])),
-        }
+        occluded = w.occluded
+        latest = self._latest  # a sample taken while nobody read (a driver's wait) is still the newest one
+        base, ee = w.plant.body_tracker_poses()
+        for name, rigid in ((cfg.base_tracker, base), (cfg.ee_tracker, ee)):
+            if name not in occluded:
+                latest[name] = rigid.to_pose()
+        for name, offset in self._cmo_trackers:
+            if name not in occluded:
+                latest[name] = (st.cmo_rigid * offset).to_pose()
         if now_ns >= self._next_ns:
             self._next_ns = now_ns + self._period_ns
-            tp = w.plant.tracker_poses()
-            for name, tip in zip(w.loop_config.link_trackers, tp.joint_tips, strict=False):
-                out[name] = tip
-        # Merge: a sample taken while nobody read (a driver's wait) is still the newest one.
-        self._latest.update({name: pose for name, pose in out.items() if name not in w.occluded})
+            for name, tip in zip(cfg.link_trackers, w.plant.joint_tips_in_world(), strict=False):
+                if name not in occluded:
+                    latest[name] = tip
 
     def __call__(self, _now_ns: int) -> dict[str, Pose]:
         latest, self._latest = self._latest, {}

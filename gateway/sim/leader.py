@@ -80,8 +80,11 @@ class SimulatedLeader:
         self._t0 = 0.0
         self._duration = 1.0
         self._hold: tuple[float, float, float] | None = None
-        self._noise = np.zeros(2)
-        self._lean = np.zeros(2)  # how far past the plan the participant leans after it ends
+        self._noise = (0.0, 0.0)
+        self._lean = (0.0, 0.0)  # how far past the plan the participant leans after it ends
+        self._goal_pose: Pose | None = None
+        self._goal_xyyaw = (0.0, 0.0, 0.0)
+        self._noise_decay: tuple[float, float, float] | None = None  # (dt, a, sqrt(1 - a^2)) of the last step
 
     @property
     def phase(self) -> LeaderPhase:
@@ -89,16 +92,23 @@ class SimulatedLeader:
 
     def step(self, goal: Pose | None, cmo: Pose, cmo_velocity: tuple[float, float, float], now_ns: int, dt: float) -> LeaderAction:
         """The wrench for this tick, given the goal CMO pose (None before the first task)."""
+        return self.act(goal, float(cmo.position[0]), float(cmo.position[1]), cmo.yaw, cmo_velocity, now_ns, dt)
+
+    def act(self, goal: Pose | None, cx: float, cy: float, cyaw: float, cmo_velocity: tuple[float, float, float],
+            now_ns: int, dt: float) -> LeaderAction:
+        """``step`` with the CMO's pose as plain numbers (x, y, yaw), as the simulated world has it."""
         p = self._p
         t = now_ns * 1e-9
-        cx, cy, cyaw = float(cmo.position[0]), float(cmo.position[1]), cmo.yaw
         vx, vy, wz = cmo_velocity
         if self._hold is None:
             self._hold = (cx, cy, cyaw)
         self._advance_noise(dt)
 
         if goal is not None:
-            g = (float(goal.position[0]), float(goal.position[1]), goal.yaw)
+            if goal is not self._goal_pose:  # a goal is read once: the operator hands the same object every tick
+                self._goal_pose = goal
+                self._goal_xyyaw = (float(goal.position[0]), float(goal.position[1]), goal.yaw)
+            g = self._goal_xyyaw
             if self._goal is None or math.hypot(g[0] - self._goal[0], g[1] - self._goal[1]) > 1e-3 or abs(wrap_angle(g[2] - self._goal[2])) > 1e-3:
                 self._goal = g
                 self._phase = LeaderPhase.REACTING
@@ -139,7 +149,8 @@ class SimulatedLeader:
         elif tau >= 1.0 and self._goal is not None:
             # The plan is over but the CMO is short of the goal: lean in, harder the longer it
             # takes (up to the force limit), as a person does when the object will not move.
-            self._lean += p.lean_rate * dt * np.array([self._goal[0] - cx, self._goal[1] - cy])
+            gain = p.lean_rate * dt
+            self._lean = (self._lean[0] + gain * (self._goal[0] - cx), self._lean[1] + gain * (self._goal[1] - cy))
         tz = p.k_hand_yaw * wrap_angle(target_yaw - cyaw) - p.c_hand_yaw * wz
         tz = max(-p.torque_max, min(p.torque_max, tz))
         return LeaderAction((fx, fy), tz, self._phase)
@@ -151,7 +162,7 @@ class SimulatedLeader:
         nominal = p.duration_base_s + p.duration_per_m_s * distance
         self._duration = max(0.5 * nominal, nominal * (1.0 + p.duration_sd * self._rng.normal()))
         self._start = (cx, cy)
-        self._lean = np.zeros(2)
+        self._lean = (0.0, 0.0)
         self._t0 = t
         self._phase = LeaderPhase.MOVING
 
@@ -160,5 +171,10 @@ class SimulatedLeader:
         p = self._p
         if p.noise_n == 0.0:
             return
-        a = math.exp(-dt / p.noise_tau_s)
-        self._noise = a * self._noise + p.noise_n * math.sqrt(1.0 - a * a) * self._rng.normal(size=2)
+        decay = self._noise_decay
+        if decay is None or decay[0] != dt:
+            a = math.exp(-dt / p.noise_tau_s)
+            decay = self._noise_decay = (dt, a, p.noise_n * math.sqrt(1.0 - a * a))
+        _, a, scale = decay
+        n0, n1 = self._rng.normal(size=2)
+        self._noise = (a * self._noise[0] + scale * float(n0), a * self._noise[1] + scale * float(n1))

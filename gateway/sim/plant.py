@@ -22,15 +22,26 @@ with an unknown load torque, driven by chamber pressures; MRAC is tested on it.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from operator import mul, sub
 
 import numpy as np
 
 from gateway.config import ArmGeometry, JointSimParams, PlantParams, StiffnessPreset
-from gateway.kinematics.constant_curvature import arm_forward, joint_rotation, joint_transform_position
-from gateway.kinematics.frames import Pose, Twist2D, quat_from_yaw, quat_mul, tracker_pose_from_body, wrap_angle, yaw_of
+from gateway.kinematics.constant_curvature import arm_forward
+from gateway.kinematics.frames import Pose, Twist2D, wrap_angle, yaw_of
 
 __all__ = ["ArmJointsSim", "PlanarPlant", "PlantState", "TrackerPoses"]
+
+# Plain-float rigid-body algebra. The plant runs every tick of the simulated world, and
+# numpy's per-call overhead on 3-vectors and quaternions was most of its cost; these
+# helpers do the same arithmetic on tuples. Quaternions are (x, y, z, w) as in frames.py,
+# rotation matrices row-major 9-tuples.
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+Mat3 = tuple[float, float, float, float, float, float, float, float, float]
+Frame = tuple[Mat3, Vec3]  # (rotation, position): T_a_b
 
 
 def _rot(yaw: float, x: float, y: float) -> tuple[float, float]:
@@ -38,20 +49,156 @@ def _rot(yaw: float, x: float, y: float) -> tuple[float, float]:
     return c * x - s * y, s * x + c * y
 
 
-@dataclass(frozen=True)
-class PlantState:
-    """Everything a simulated sensor could read, at one instant (world frame unless noted)."""
+def _qmul(a: Sequence[float], b: Sequence[float]) -> Quat:
+    """Hamilton product a ⊗ b (as ``frames.quat_mul``)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
 
-    t_s: float
-    base_pose: Pose
-    base_twist: Twist2D  # actual, base frame
-    ee_pose: Pose
-    cmo_pose: Pose  # the CMO centre
-    cmo_velocity: tuple[float, float, float]  # (v_x, v_y, yaw rate), world
-    arm_displacement: tuple[float, float, float]  # end effector from its rest, base frame (x, y, yaw)
-    human_force: tuple[float, float]  # at the handles, world, N
-    human_torque: float  # N m about z
-    arm_force: tuple[float, float]  # the arm on the CMO at the end effector, world, N
+
+def _qnormalise(q: Sequence[float]) -> Quat:
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return (x / n, y / n, z / n, w / n)
+
+
+def _qmatrix(q: Sequence[float]) -> Mat3:
+    """Rotation matrix of a unit quaternion (as ``frames.quat_to_matrix``)."""
+    x, y, z, w = q
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y))
+
+
+def _mat_quat(m: Mat3) -> Quat:
+    """Quaternion (w >= 0) of a rotation matrix (as ``frames.quat_from_matrix``)."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = ((m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s)
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = (0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s)
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = ((m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
+    x, y, z, w = _qnormalise(q)
+    return (-x, -y, -z, -w) if w < 0 else (x, y, z, w)
+
+
+def _mm(a: Mat3, b: Mat3) -> Mat3:
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+            a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+            a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8)
+
+
+def _mv(m: Mat3, v: Sequence[float]) -> Vec3:
+    x, y, z = v
+    return (m[0] * x + m[1] * y + m[2] * z, m[3] * x + m[4] * y + m[5] * z, m[6] * x + m[7] * y + m[8] * z)
+
+
+def _compose(a: Frame, b: Frame) -> Frame:
+    """T_a_c = T_a_b * T_b_c."""
+    ra, pa = a
+    rb, pb = b
+    q = _mv(ra, pb)
+    return _mm(ra, rb), (pa[0] + q[0], pa[1] + q[1], pa[2] + q[2])
+
+
+def _frame_of(pose: Pose) -> Frame:
+    return _qmatrix(tuple(float(v) for v in pose.quaternion)), tuple(float(v) for v in pose.position)  # type: ignore[return-value]
+
+
+def _pose(position: Sequence[float], quaternion: Sequence[float]) -> Pose:
+    return Pose(np.array(position, dtype=float), np.array(quaternion, dtype=float))
+
+
+@dataclass(frozen=True)
+class RigidPose:
+    """A pose as plain floats, turned into a ``Pose`` only when one is needed."""
+
+    position: Vec3
+    quaternion: Quat  # unit
+
+    @staticmethod
+    def of(pose: Pose) -> RigidPose:
+        return RigidPose(tuple(float(v) for v in pose.position), tuple(float(v) for v in pose.quaternion))  # type: ignore[arg-type]
+
+    def __mul__(self, other: RigidPose) -> RigidPose:
+        """Compose: (T_a_b * T_b_c) = T_a_c (as ``Pose.__mul__``)."""
+        p = self.position
+        q = _mv(_qmatrix(self.quaternion), other.position)
+        return RigidPose((p[0] + q[0], p[1] + q[1], p[2] + q[2]), _qnormalise(_qmul(self.quaternion, other.quaternion)))
+
+    def inverse(self) -> RigidPose:
+        x, y, z, w = self.quaternion
+        p = _mv(_qmatrix((-x, -y, -z, w)), self.position)
+        return RigidPose((-p[0], -p[1], -p[2]), (-x, -y, -z, w))
+
+    def rotate_into(self, x: float, y: float, z: float) -> Vec3:
+        """A world vector expressed in this frame (R^T v)."""
+        r = _qmatrix(self.quaternion)
+        return (r[0] * x + r[3] * y + r[6] * z, r[1] * x + r[4] * y + r[7] * z, r[2] * x + r[5] * y + r[8] * z)
+
+    @property
+    def yaw(self) -> float:
+        return yaw_of(self.quaternion)  # type: ignore[arg-type]
+
+    def to_pose(self) -> Pose:
+        return _pose(self.position, self.quaternion)
+
+
+class PlantState:
+    """Everything a simulated sensor could read, at one instant (world frame unless noted).
+
+    The poses are kept as floats (``*_rigid``); the ``Pose`` views are built on first use,
+    as most readers of a tick need only a few numbers of them.
+    """
+
+    __slots__ = ("t_s", "base_rigid", "base_twist", "ee_rigid", "cmo_rigid", "cmo_velocity", "arm_displacement",
+                 "human_force", "human_torque", "arm_force", "_poses")
+
+    def __init__(self, t_s: float, base_rigid: RigidPose, base_twist: Twist2D, ee_rigid: RigidPose, cmo_rigid: RigidPose,
+                 cmo_velocity: tuple[float, float, float], arm_displacement: tuple[float, float, float],
+                 human_force: tuple[float, float], human_torque: float, arm_force: tuple[float, float]) -> None:
+        self.t_s = t_s
+        self.base_rigid = base_rigid
+        self.base_twist = base_twist  # actual, base frame
+        self.ee_rigid = ee_rigid
+        self.cmo_rigid = cmo_rigid  # the CMO centre
+        self.cmo_velocity = cmo_velocity  # (v_x, v_y, yaw rate), world
+        self.arm_displacement = arm_displacement  # end effector from its rest, base frame (x, y, yaw)
+        self.human_force = human_force  # at the handles, world, N
+        self.human_torque = human_torque  # N m about z
+        self.arm_force = arm_force  # the arm on the CMO at the end effector, world, N
+        self._poses: dict[str, Pose] = {}
+
+    def _view(self, name: str, rigid: RigidPose) -> Pose:
+        pose = self._poses.get(name)
+        if pose is None:
+            pose = self._poses[name] = rigid.to_pose()
+        return pose
+
+    @property
+    def base_pose(self) -> Pose:
+        return self._view("base", self.base_rigid)
+
+    @property
+    def ee_pose(self) -> Pose:
+        return self._view("ee", self.ee_rigid)
+
+    @property
+    def cmo_pose(self) -> Pose:
+        return self._view("cmo", self.cmo_rigid)
 
 
 @dataclass(frozen=True)
@@ -72,18 +219,22 @@ class PlanarPlant:
     def __init__(self, params: PlantParams, preset: StiffnessPreset, q_rest: tuple[float, ...], base_pose: Pose | None = None) -> None:
         self._p = params
         self._preset = preset
+        self._chain = _ArmChain(params.arm)
         self._q_rest = np.array(q_rest, dtype=float)
         rest = arm_forward(self._q_rest, params.arm).end_effector
         r = rest.rotation
         if abs(r[2, 0]) > 1e-6 or abs(r[2, 1]) > 1e-6:
             raise ValueError("PlanarPlant needs an arm rest pose that holds the end effector level (z up)")
-        self._rest = rest  # T_base_ee at rest
+        self._rest_xyz: Vec3 = tuple(float(v) for v in rest.position)  # type: ignore[assignment]  # T_base_ee at rest
+        self._rest_q: Quat = tuple(float(v) for v in rest.quaternion)  # type: ignore[assignment]
         self._rest_yaw = yaw_of(rest.quaternion)
+        self._ee_to_centre = RigidPose.of(params.cmo.ee_to_centre)
         self._r_ec = (float(params.cmo.ee_to_centre.position[0]), float(params.cmo.ee_to_centre.position[1]))
         self._r_eh = (float(params.cmo.ee_to_handles.position[0]), float(params.cmo.ee_to_handles.position[1]))
+        self._tracker_inv = (RigidPose.of(params.trackers.base).inverse(), RigidPose.of(params.trackers.end_effector).inverse())
         base = base_pose if base_pose is not None else Pose.identity()
         self._xb, self._yb, self._psib = float(base.position[0]), float(base.position[1]), base.yaw
-        self._twist = Twist2D()
+        self._vx = self._vy = self._w = 0.0  # the base's actual twist, base frame
         # CMO state: centre position, yaw, and their rates, starting at rest.
         ax, ay = self._anchor()
         self._psic = self._psib + self._rest_yaw
@@ -94,14 +245,14 @@ class PlanarPlant:
         self._force = (0.0, 0.0)
         self._torque = 0.0
         self._arm_force = (0.0, 0.0)
-        self._x_rest = np.concatenate([self._q_rest, np.ones(len(params.arm.joint_lengths))])
-        self._x_arm = self._x_rest.copy()
+        self._x_rest = [float(v) for v in self._q_rest] + [1.0] * len(params.arm.joint_lengths)
+        self._x_arm = list(self._x_rest)
         self._state = self._read()
 
     # ----------------------------------------------------------------- geometry
 
     def _anchor(self) -> tuple[float, float]:
-        rx, ry = _rot(self._psib, float(self._rest.position[0]), float(self._rest.position[1]))
+        rx, ry = _rot(self._psib, self._rest_xyz[0], self._rest_xyz[1])
         return self._xb + rx, self._yb + ry
 
     def _ee_xy(self) -> tuple[float, float]:
@@ -125,47 +276,55 @@ class PlanarPlant:
         h = dt / n
         self._force = (float(human_force[0]), float(human_force[1]))
         self._torque = float(human_torque)
+        cmd = (twist_cmd.v_x, twist_cmd.v_y, twist_cmd.omega)
         for _ in range(n):
-            self._substep(twist_cmd, h)
+            self._substep(cmd, h)
         self._t += dt
         self._state = self._read()
         return self._state
 
-    def _substep(self, cmd: Twist2D, h: float) -> None:
+    def _substep(self, cmd: tuple[float, float, float], h: float) -> None:
         p, k = self._p, self._preset
         # Base: rate-limited twist, then pose.
-        dvx, dvy = cmd.v_x - self._twist.v_x, cmd.v_y - self._twist.v_y
+        dvx, dvy = cmd[0] - self._vx, cmd[1] - self._vy
         dv = math.hypot(dvx, dvy)
         lim = p.base_accel_max * h
         if dv > lim:
             dvx, dvy = dvx * lim / dv, dvy * lim / dv
-        dw = max(-p.base_yaw_accel_max * h, min(p.base_yaw_accel_max * h, cmd.omega - self._twist.omega))
-        tw = Twist2D(self._twist.v_x + dvx, self._twist.v_y + dvy, self._twist.omega + dw)
-        self._twist = tw
-        wx, wy = _rot(self._psib, tw.v_x, tw.v_y)
+        dw = max(-p.base_yaw_accel_max * h, min(p.base_yaw_accel_max * h, cmd[2] - self._w))
+        vx, vy, w = self._vx + dvx, self._vy + dvy, self._w + dw
+        self._vx, self._vy, self._w = vx, vy, w
+        c, s = math.cos(self._psib), math.sin(self._psib)
+        wx, wy = c * vx - s * vy, s * vx + c * vy
         self._xb += wx * h
         self._yb += wy * h
-        self._psib += tw.omega * h
+        self._psib += w * h
 
         # Arm: spring-damper in the base frame between its rest point and the end effector.
-        ax, ay = self._anchor()
-        rrx, rry = _rot(self._psib, float(self._rest.position[0]), float(self._rest.position[1]))
-        vax, vay = wx - tw.omega * rry, wy + tw.omega * rrx
-        ex, ey = self._ee_xy()
-        ocx, ocy = _rot(self._psic, *self._r_ec)  # end effector -> centre, world
+        c, s = math.cos(self._psib), math.sin(self._psib)
+        rx, ry = self._rest_xyz[0], self._rest_xyz[1]
+        rrx, rry = c * rx - s * ry, s * rx + c * ry
+        ax, ay = self._xb + rrx, self._yb + rry
+        vax, vay = wx - w * rry, wy + w * rrx
+        cc, sc = math.cos(self._psic), math.sin(self._psic)
+        ocx, ocy = cc * self._r_ec[0] - sc * self._r_ec[1], sc * self._r_ec[0] + cc * self._r_ec[1]  # end effector -> centre, world
+        ex, ey = self._xc - ocx, self._yc - ocy
         vex, vey = self._vxc + self._wc * ocy, self._vyc - self._wc * ocx
-        dx, dy = _rot(-self._psib, ex - ax, ey - ay)
-        dvx_b, dvy_b = _rot(-self._psib, vex - vax, vey - vay)
+        ux, uy = ex - ax, ey - ay
+        dx, dy = c * ux + s * uy, -s * ux + c * uy  # by -psib
+        ux, uy = vex - vax, vey - vay
+        dvx_b, dvy_b = c * ux + s * uy, -s * ux + c * uy
         fbx = -k.k_xy[0] * dx - k.c_xy[0] * dvx_b
         fby = -k.k_xy[1] * dy - k.c_xy[1] * dvy_b
-        fax, fay = _rot(self._psib, fbx, fby)
+        fax, fay = c * fbx - s * fby, s * fbx + c * fby
         d_yaw = wrap_angle(self._psic - self._psib - self._rest_yaw)
-        tau_arm = -k.k_yaw * d_yaw - k.c_yaw * (self._wc - tw.omega)
+        tau_arm = -k.k_yaw * d_yaw - k.c_yaw * (self._wc - w)
         self._arm_force = (fax, fay)
 
         # CMO: rigid body about its centre, forces at the end effector and the handles.
         fhx, fhy = self._force
-        ohx, ohy = _rot(self._psic, self._r_eh[0] - self._r_ec[0], self._r_eh[1] - self._r_ec[1])
+        hx, hy = self._r_eh[0] - self._r_ec[0], self._r_eh[1] - self._r_ec[1]
+        ohx, ohy = cc * hx - sc * hy, sc * hx + cc * hy
         torque = (ohx * fhy - ohy * fhx) + (-ocx * fay + ocy * fax) + tau_arm + self._torque
         m, inertia = p.cmo.mass, p.cmo.yaw_inertia
         self._vxc += (fhx + fax) / m * h
@@ -182,97 +341,241 @@ class PlanarPlant:
         return self._state
 
     def _read(self) -> PlantState:
-        base = Pose.from_xy_yaw(self._xb, self._yb, self._psib)
+        half = 0.5 * self._psib
+        base = RigidPose((self._xb, self._yb, 0.0), (0.0, 0.0, math.sin(half), math.cos(half)))
         ex, ey = self._ee_xy()
         d_yaw = wrap_angle(self._psic - self._psib - self._rest_yaw)
-        ee_q = quat_mul(quat_from_yaw(self._psib + d_yaw), self._rest.quaternion)
-        ee = Pose(np.array([ex, ey, float(self._rest.position[2])]), ee_q)
-        cmo = ee * self._p.cmo.ee_to_centre
+        half = 0.5 * (self._psib + d_yaw)
+        ee_q = _qnormalise(_qmul((0.0, 0.0, math.sin(half), math.cos(half)), self._rest_q))
+        ee = RigidPose((ex, ey, self._rest_xyz[2]), ee_q)
+        cmo = ee * self._ee_to_centre
         ax, ay = self._anchor()
         dx, dy = _rot(-self._psib, ex - ax, ey - ay)
-        return PlantState(
-            t_s=self._t,
-            base_pose=base,
-            base_twist=self._twist,
-            ee_pose=ee,
-            cmo_pose=cmo,
-            cmo_velocity=(self._vxc, self._vyc, self._wc),
-            arm_displacement=(dx, dy, d_yaw),
-            human_force=self._force,
-            human_torque=self._torque,
-            arm_force=self._arm_force,
-        )
+        return PlantState(self._t, base, Twist2D(self._vx, self._vy, self._w), ee, cmo, (self._vxc, self._vyc, self._wc),
+                          (dx, dy, d_yaw), self._force, self._torque, self._arm_force)
+
+    def _solve(self) -> tuple[list[float], list[float], list[Frame], list[Frame], Frame]:
+        """The arm's joint coordinates for the current state, and its frames in the base (IK, warm-started)."""
+        d = self._state.arm_displacement
+        rest = self._rest_xyz
+        target = (rest[0] + d[0], rest[1] + d[1], rest[2], self._rest_yaw + d[2])
+        self._x_arm = self._chain.solve(self._x_arm, self._x_rest, target)
+        n = len(self._p.arm.joint_lengths)
+        q, scale = self._x_arm[:2 * n], self._x_arm[2 * n:]
+        bases, tips, ee = self._chain.frames(self._x_arm)
+        return q, [length * s for length, s in zip(self._p.arm.joint_lengths, scale, strict=True)], bases, tips, ee
+
+    def _in_world(self, frame: Frame) -> RigidPose:
+        base = self._state.base_rigid
+        r, p = frame
+        return base * RigidPose(p, _mat_quat(r))
+
+    def joint_tips_in_world(self) -> tuple[Pose, ...]:
+        """The tip disk of every joint in the world, where the link trackers sit (solves the arm's joint angles)."""
+        _q, _lengths, _bases, tips, _ee = self._solve()
+        return tuple(self._in_world(f).to_pose() for f in tips)
 
     def tracker_poses(self) -> TrackerPoses:
         """Tracker readings for the current state (solves the arm's joint angles; not free, call when needed)."""
-        st = self.state
-        d = st.arm_displacement
-        rest = self._rest.position
-        target = np.array([float(rest[0]) + d[0], float(rest[1]) + d[1], float(rest[2]), self._rest_yaw + d[2]])
-        self._x_arm = _solve_arm(self._x_arm, self._x_rest, target, self._p.arm)
-        q, lengths = self._x_arm[:6], np.asarray(self._p.arm.joint_lengths) * self._x_arm[6:]
-        frames = arm_forward(q, self._p.arm, lengths)
-        base = st.base_pose
-        offsets = self._p.trackers
+        q, lengths, bases, tips, ee = self._solve()
+        base = self._state.base_rigid
+        inv_base, inv_ee = self._tracker_inv
         return TrackerPoses(
-            base=tracker_pose_from_body(base, offsets.base),
-            end_effector=tracker_pose_from_body(base * frames.end_effector, offsets.end_effector),
-            joint_bases=tuple(base * f for f in frames.joint_bases),
-            joint_tips=tuple(base * f for f in frames.joint_tips),
-            q=q.copy(),
-            joint_lengths=lengths,
+            base=(base * inv_base).to_pose(),
+            end_effector=(self._in_world(ee) * inv_ee).to_pose(),
+            joint_bases=tuple(self._in_world(f).to_pose() for f in bases),
+            joint_tips=tuple(self._in_world(f).to_pose() for f in tips),
+            q=np.array(q),
+            joint_lengths=np.array(lengths),
         )
 
+    def body_tracker_poses(self) -> tuple[RigidPose, RigidPose]:
+        """Where the base and end-effector trackers read now (through their mounting offsets), as floats."""
+        st = self._state
+        inv_base, inv_ee = self._tracker_inv
+        return st.base_rigid * inv_base, st.ee_rigid * inv_ee
 
-def _matrix(pose: Pose) -> np.ndarray:
-    t = np.eye(4)
-    t[:3, :3] = pose.rotation
-    t[:3, 3] = pose.position
-    return t
+
+def _sinc_terms(phi: float) -> tuple[float, float]:
+    """sin(phi)/phi and (1 - cos phi)/phi^2, by series near zero (as in constant_curvature)."""
+    if phi < 1e-4:
+        p2 = phi * phi
+        return 1.0 - p2 / 6.0, 0.5 - p2 / 24.0
+    return math.sin(phi) / phi, (1.0 - math.cos(phi)) / (phi * phi)
 
 
-def _ee_features(x: np.ndarray, arm: ArmGeometry) -> np.ndarray:
-    """(x, y, z, yaw) of the end effector for x = (q (6), arc lengths / rest lengths (3)).
+def _sinc_slopes(phi: float) -> tuple[float, float]:
+    """(d/dphi of the two ``_sinc_terms``) / phi, for their derivatives along u and v; series near zero."""
+    p2 = phi * phi
+    if phi < 0.1:
+        return -1.0 / 3.0 + p2 / 30.0 - p2 * p2 / 840.0, -1.0 / 12.0 + p2 / 180.0 - p2 * p2 / 6720.0
+    s, c = math.sin(phi), math.cos(phi)
+    return (phi * c - s) / (p2 * phi), (phi * s - 2.0 * (1.0 - c)) / (p2 * p2)
 
-    The same chain as ``arm_forward`` in 4 x 4 matrices: this runs inside the solver's
-    finite differences, where building Pose objects would dominate.
+
+class _ArmChain:
+    """The constant-curvature arm of ``arm_forward`` in plain floats, with its analytic Jacobian.
+
+    x = (u0, v0, u1, v1, ..., arc length / rest length of each joint). The features are
+    the end effector's (x, y, z, yaw) in the base frame.
     """
-    t = _matrix(arm.mount)
-    joint = np.eye(4)
-    for j, length in enumerate(arm.joint_lengths):
-        u, v = x[2 * j], x[2 * j + 1]
-        joint[:3, :3] = joint_rotation(u, v)
-        joint[:3, 3] = joint_transform_position(u, v, length * x[6 + j])
-        t = t @ joint
-        if j < len(arm.link_lengths):
-            t[:3, 3] += t[:3, 2] * arm.link_lengths[j]
-    t = t @ _matrix(arm.tip_to_ee)
-    return np.array([t[0, 3], t[1, 3], t[2, 3], math.atan2(t[1, 0], t[0, 0])])
+
+    def __init__(self, arm: ArmGeometry) -> None:
+        self._n = len(arm.joint_lengths)
+        self._lengths = tuple(float(v) for v in arm.joint_lengths)
+        self._links = tuple(float(v) for v in arm.link_lengths)
+        self._mount = _frame_of(arm.mount)
+        self._tip_to_ee = _frame_of(arm.tip_to_ee)
+
+    @staticmethod
+    def _joint(u: float, v: float, length: float) -> tuple[Mat3, Vec3, float, float]:
+        a, b = _sinc_terms(math.hypot(u, v))
+        rot = (1.0 - b * v * v, b * u * v, a * v,
+               b * u * v, 1.0 - b * u * u, -a * u,
+               -a * v, a * u, 1.0 - b * (u * u + v * v))
+        return rot, (length * v * b, -length * u * b, length * a), a, b
+
+    def frames(self, x: Sequence[float]) -> tuple[list[Frame], list[Frame], Frame]:
+        """Every joint's base and tip disk, and the end effector, in the base frame (``arm_forward``)."""
+        bases: list[Frame] = []
+        tips: list[Frame] = []
+        frame = self._mount
+        for j in range(self._n):
+            bases.append(frame)
+            rot, pos, _a, _b = self._joint(x[2 * j], x[2 * j + 1], self._lengths[j] * x[2 * self._n + j])
+            frame = _compose(frame, (rot, pos))
+            tips.append(frame)
+            if j < len(self._links):
+                r, p = frame
+                link = self._links[j]
+                frame = (r, (p[0] + r[2] * link, p[1] + r[5] * link, p[2] + r[8] * link))
+        return bases, tips, _compose(frame, self._tip_to_ee)
+
+    def features(self, x: Sequence[float]) -> tuple[Vec3, float, list[list[float]]]:
+        """End-effector position, yaw, and d(x, y, z, yaw)/dx (4 rows), at x."""
+        n = self._n
+        prefix: list[Mat3] = []
+        joints: list[tuple[Mat3, Vec3, float, float]] = []
+        r, p = self._mount
+        for j in range(n):
+            prefix.append(r)
+            jr, jp, a, b = self._joint(x[2 * j], x[2 * j + 1], self._lengths[j] * x[2 * n + j])
+            joints.append((jr, jp, a, b))
+            q = _mv(r, jp)
+            p = (p[0] + q[0], p[1] + q[1], p[2] + q[2])
+            r = _mm(r, jr)
+            if j < len(self._links):
+                link = self._links[j]
+                p = (p[0] + r[2] * link, p[1] + r[5] * link, p[2] + r[8] * link)
+        er, ep = self._tip_to_ee
+        q = _mv(r, ep)
+        pos = (p[0] + q[0], p[1] + q[1], p[2] + q[2])
+        rot = _mm(r, er)
+        t00, t10 = rot[0], rot[3]
+        yaw_den = t00 * t00 + t10 * t10
+        jac = [[0.0] * (3 * n) for _ in range(4)]
+        # Backward: the end effector seen from each joint's tip disk (position, and its x axis).
+        sp: Vec3 = ep
+        sc: Vec3 = (er[0], er[3], er[6])
+        for j in range(n - 1, -1, -1):
+            if j < len(self._links):
+                sp = (sp[0], sp[1], sp[2] + self._links[j])
+            jr, jp, a, b = joints[j]
+            u, v = x[2 * j], x[2 * j + 1]
+            length = self._lengths[j] * x[2 * n + j]
+            big_a, big_b = _sinc_slopes(math.hypot(u, v))
+            uu, vv, uv = u * u, v * v, u * v
+            w2 = uu + vv
+            k22 = big_b * w2 + 2.0 * b
+            d_u = (-big_b * u * vv, big_b * uu * v + b * v, big_a * uv,
+                   big_b * uu * v + b * v, -big_b * uu * u - 2.0 * b * u, -big_a * uu - a,
+                   -big_a * uv, big_a * uu + a, -k22 * u)
+            d_v = (-big_b * vv * v - 2.0 * b * v, big_b * u * vv + b * u, big_a * vv + a,
+                   big_b * u * vv + b * u, -big_b * uu * v, -big_a * uv,
+                   -big_a * vv - a, big_a * uv, -k22 * v)
+            dp_u = (length * big_b * uv, -length * (big_b * uu + b), length * big_a * u)
+            dp_v = (length * (big_b * vv + b), -length * big_b * uv, length * big_a * v)
+            pr = prefix[j]
+            for col, d_rot, d_pos in ((2 * j, d_u, dp_u), (2 * j + 1, d_v, dp_v)):
+                m = _mv(d_rot, sp)
+                dpos = _mv(pr, (m[0] + d_pos[0], m[1] + d_pos[1], m[2] + d_pos[2]))
+                dcol = _mv(pr, _mv(d_rot, sc))
+                jac[0][col], jac[1][col], jac[2][col] = dpos
+                jac[3][col] = (t00 * dcol[1] - t10 * dcol[0]) / yaw_den
+            ds = _mv(pr, (self._lengths[j] * v * b, -self._lengths[j] * u * b, self._lengths[j] * a))
+            col = 2 * n + j
+            jac[0][col], jac[1][col], jac[2][col] = ds
+            # Step back over the joint: the end effector seen from its base disk.
+            q = _mv(jr, sp)
+            sp = (q[0] + jp[0], q[1] + jp[1], q[2] + jp[2])
+            sc = _mv(jr, sc)
+        return pos, math.atan2(t10, t00), jac
+
+    def solve(self, x0: Sequence[float], x_rest: Sequence[float], target: Sequence[float]) -> list[float]:
+        """Joint angles and bellows extensions that put the end effector at (x, y, z, yaw), nearest rest.
+
+        Minimum-norm Gauss-Newton: each step solves the linearised constraint for the point
+        nearest the rest configuration, x <- x_rest + J^+ (r - J (x_rest - x)), with the
+        analytic Jacobian (J^+ = J^T (J J^T)^-1, J has full row rank away from a singular
+        arm); warm-started from the previous solution it converges in a few steps. Roll and
+        pitch follow.
+        """
+        x = list(x0)
+        for _ in range(30):
+            pos, yaw, jac = self.features(x)
+            r = (target[0] - pos[0], target[1] - pos[1], target[2] - pos[2], wrap_angle(target[3] - yaw))
+            dr = list(map(sub, x_rest, x))
+            e = [rk - sum(map(mul, row, dr)) for rk, row in zip(r, jac)]
+            j0, j1, j2, j3 = jac
+            d01, d02, d03 = sum(map(mul, j0, j1)), sum(map(mul, j0, j2)), sum(map(mul, j0, j3))
+            d12, d13, d23 = sum(map(mul, j1, j2)), sum(map(mul, j1, j3)), sum(map(mul, j2, j3))
+            gram = [[sum(map(mul, j0, j0)), d01, d02, d03], [d01, sum(map(mul, j1, j1)), d12, d13],
+                    [d02, d12, sum(map(mul, j2, j2)), d23], [d03, d13, d23, sum(map(mul, j3, j3))]]
+            y = _spd_solve4(gram, e)
+            if y is None:  # a singular arm: the pseudo-inverse's least-squares answer
+                j_np = np.array(jac)
+                x_new = [float(v) for v in np.asarray(x_rest) + np.linalg.pinv(j_np) @ (np.array(r) - j_np @ np.array(dr))]
+            else:
+                y0, y1, y2, y3 = y
+                x_new = [xr + a * y0 + b * y1 + c * y2 + d * y3 for xr, a, b, c, d in zip(x_rest, j0, j1, j2, j3)]
+            done = max(map(abs, map(sub, x_new, x))) < 1e-7 and max(map(abs, r)) < 1e-9
+            x = x_new
+            if done:
+                break
+        return x
 
 
-def _solve_arm(x0: np.ndarray, x_rest: np.ndarray, target: np.ndarray, arm: ArmGeometry) -> np.ndarray:
-    """Joint angles and bellows extensions that put the end effector at (x, y, z, yaw), nearest rest.
-
-    Minimum-norm Gauss-Newton: each step solves the linearised constraint for the point
-    nearest the rest configuration, x <- x_rest + J^+ (r - J (x_rest - x)); warm-started
-    from the previous solution it converges in a few steps. Roll and pitch follow.
-    """
-    x = x0.copy()
-    jac = np.empty((4, x.size))
-    for _ in range(30):
-        f = _ee_features(x, arm)
-        r = target - f
-        r[3] = wrap_angle(r[3])
-        for i in range(x.size):
-            dx = np.zeros(x.size)
-            dx[i] = 1e-7
-            jac[:, i] = (_ee_features(x + dx, arm) - f) / 1e-7
-        x_new = x_rest + np.linalg.pinv(jac) @ (r - jac @ (x_rest - x))
-        done = np.max(np.abs(x_new - x)) < 1e-7 and np.max(np.abs(r)) < 1e-9
-        x = x_new
-        if done:
-            break
-    return x
+def _spd_solve4(a: list[list[float]], b: Sequence[float]) -> tuple[float, float, float, float] | None:
+    """Solve A y = b for a symmetric positive-definite 4 x 4 A (Cholesky); None if A is (nearly) singular."""
+    (a00, a01, a02, a03), (_, a11, a12, a13), (_, _, a22, a23), (_, _, _, a33) = a
+    tiny = 1e-14 * max(a00, a11, a22, a33)
+    if a00 <= tiny:
+        return None
+    l00 = math.sqrt(a00)
+    l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
+    s = a11 - l10 * l10
+    if s <= tiny:
+        return None
+    l11 = math.sqrt(s)
+    l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
+    s = a22 - l20 * l20 - l21 * l21
+    if s <= tiny:
+        return None
+    l22 = math.sqrt(s)
+    l32 = (a23 - l30 * l20 - l31 * l21) / l22
+    s = a33 - l30 * l30 - l31 * l31 - l32 * l32
+    if s <= tiny:
+        return None
+    l33 = math.sqrt(s)
+    z0 = b[0] / l00
+    z1 = (b[1] - l10 * z0) / l11
+    z2 = (b[2] - l20 * z0 - l21 * z1) / l22
+    z3 = (b[3] - l30 * z0 - l31 * z1 - l32 * z2) / l33
+    y3 = z3 / l33
+    y2 = (z2 - l32 * y3) / l22
+    y1 = (z1 - l21 * y2 - l31 * y3) / l11
+    y0 = (z0 - l10 * y1 - l20 * y2 - l30 * y3) / l00
+    return y0, y1, y2, y3
 
 
 class ArmJointsSim:
