@@ -174,6 +174,7 @@ class Estimate:
     steer_angles: tuple[float, ...] | None
     human_force: tuple[float, float, float] | None
     robot_force: tuple[float, float, float] | None
+    cmo: Pose | None = None  # the CMO centre (end effector * ee_to_centre)
 
 
 @dataclass(frozen=True)
@@ -225,8 +226,7 @@ def _world_vector(pose: Pose | None, local: tuple[float, float, float]) -> tuple
     """A vector given in a body frame, in the world (the sensors sit on the CMO, axes with its frame)."""
     if pose is None:
         return local
-    v = pose.rotation @ np.asarray(local, dtype=float)
-    return (float(v[0]), float(v[1]), float(v[2]))
+    return pose.rotate(*local)
 
 
 class GatewayLoop:
@@ -381,7 +381,7 @@ class GatewayLoop:
     def _estimate_from(self, snap: dict[str, Any]) -> Estimate:
         cfg = self.config
         poses: PoseReading | None = snap["poses"]
-        seen = dict(poses.poses) if poses is not None else {}
+        seen = poses.poses if poses is not None else {}
         base = body_pose_from_tracker(seen[cfg.base_tracker].pose, cfg.trackers.base) if cfg.base_tracker in seen else None
         ee = body_pose_from_tracker(seen[cfg.ee_tracker].pose, cfg.trackers.end_effector) if cfg.ee_tracker in seen else None
         q = None
@@ -410,12 +410,15 @@ class GatewayLoop:
         wrenches: dict[str, WrenchReading | None] = snap["wrenches"]
         handles = [wrenches.get(n) for n in cfg.handle_sensors]
         if handles and all(w is not None and w.wrench is not None for w in handles):
-            f = np.sum([w.wrench[:3] for w in handles], axis=0)  # type: ignore[union-attr]
-            human = _world_vector(cmo, (float(f[0]), float(f[1]), float(f[2])))
+            fx, fy, fz = 0.0, 0.0, 0.0
+            for i, w in enumerate(handles):  # summed in order, as numpy's sum over axis 0
+                wx, wy, wz = w.wrench[:3]  # type: ignore[union-attr]
+                fx, fy, fz = (wx, wy, wz) if i == 0 else (fx + wx, fy + wy, fz + wz)
+            human = _world_vector(cmo, (float(fx), float(fy), float(fz)))
         rw = wrenches.get(cfg.robot_sensor)
         if rw is not None and rw.wrench is not None:
             robot = _world_vector(cmo, tuple(float(v) for v in rw.wrench[:3]))  # type: ignore[arg-type]
-        return Estimate(base, ee, q, twist, steer, human, robot)
+        return Estimate(base, ee, q, twist, steer, human, robot, cmo)
 
     def _health_from(self, snap: dict[str, Any], est: Estimate, now_ns: int) -> Health:
         cfg = self.config
@@ -440,7 +443,7 @@ class GatewayLoop:
         if self.mrac_mode != MracMode.OFF:
             required += list(cfg.link_trackers)
         poses: PoseReading | None = snap["poses"]
-        seen = dict(poses.poses) if poses is not None else {}
+        seen = poses.poses if poses is not None else {}
         stamps = {n: (seen[n].t_ns if n in seen else None) for n in required}
         if poses is not None:
             driver_faults += [self._fault_text(f) for f in poses.faults
@@ -630,21 +633,21 @@ class GatewayLoop:
             if name not in self._last_poses:
                 return pose_in_frame(0.0, 0.0, 0.0, t_ns=0)  # never seen: identity, time 0
             p, t_ns = self._last_poses[name]
-            x, y, z = (float(v) for v in p.position)
-            return pose_in_frame(x, y, z, quaternion=tuple(float(v) for v in p.quaternion), t_ns=t_ns)
+            x, y, z = p.xyz
+            return pose_in_frame(x, y, z, quaternion=p.xyzw, t_ns=t_ns)
 
         def vec(v: Any) -> dict[str, float]:
-            v = (0.0, 0.0, 0.0) if v is None else v
-            return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+            x, y, z = (0.0, 0.0, 0.0) if v is None else v
+            return {"x": float(x), "y": float(y), "z": float(z)}
 
         def twist(t: Twist2D | None) -> dict[str, float]:
             t = t or Twist2D()
             return {"vx": t.v_x, "vy": t.v_y, "wz": t.omega}
 
-        cmo = est.ee * self.config.cmo.ee_to_centre if est.ee is not None else None
-        dp = self.displacement.delta_p if self.displacement is not None and self.displacement.zeroed else None
-        q = est.q
-        joints = [] if q is None else [{"u": float(q[2 * j]), "v": float(q[2 * j + 1])} for j in range(len(q) // 2)]
+        cmo = est.cmo if est.cmo is not None or est.ee is None else est.ee * self.config.cmo.ee_to_centre
+        dp = self.displacement.delta_p_xyz if self.displacement is not None and self.displacement.zeroed else None
+        q = None if est.q is None else est.q.tolist()
+        joints = [] if q is None else [{"u": q[2 * j], "v": q[2 * j + 1]} for j in range(len(q) // 2)]
         wheel_cmd = [float(setpoints[w].vel) if w in setpoints else 0.0 for _, w, _ in self.wiring.modules]
         return {
             "tick": self.tick_count,

@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from gateway.config import Condition, DeadbandShape
-from gateway.kinematics.frames import Pose, Twist2D, reference_point_in_base, relative_yaw, wrap_angle
+from gateway.kinematics.frames import Pose, Twist2D, Vec3, reference_point_in_base, reference_point_xyz, relative_yaw, wrap_angle
 
 __all__ = ["DisplacementController", "NotZeroedError", "deadband_velocity", "deadband_scalar"]
 
@@ -68,9 +68,9 @@ class DisplacementController:
     def __init__(self, condition: Condition, ee_to_cmo_centre: Pose) -> None:
         self._condition = condition
         self._ee_to_cmo_centre = ee_to_cmo_centre
-        self._p0: np.ndarray | None = None
+        self._p0: Vec3 | None = None
         self._yaw0 = 0.0
-        self._delta_p = np.zeros(3)
+        self._delta_p: Vec3 = (0.0, 0.0, 0.0)
 
     @property
     def condition(self) -> Condition:
@@ -83,12 +83,17 @@ class DisplacementController:
     @property
     def p0(self) -> np.ndarray | None:
         """p_{b->e,0}^{mb} of the chosen reference point, or None before zero()."""
-        return None if self._p0 is None else self._p0.copy()
+        return None if self._p0 is None else np.array(self._p0)
 
     @property
     def delta_p(self) -> np.ndarray:
         """The last Δp^{mb} (x, y, z; z is measured but never used)."""
-        return self._delta_p.copy()
+        return np.array(self._delta_p)
+
+    @property
+    def delta_p_xyz(self) -> Vec3:
+        """``delta_p`` as three floats."""
+        return self._delta_p
 
     def set_condition(self, condition: Condition) -> None:
         """New set, new parameters; the next step needs a fresh zero()."""
@@ -101,18 +106,20 @@ class DisplacementController:
 
     def zero(self, base: Pose, end_effector: Pose) -> np.ndarray:
         """Algorithm 1 line 1: capture p_{b->e,0}^{mb} (and the rest heading); returns it."""
-        self._p0 = self.reference_point(base, end_effector)
+        self._p0 = reference_point_xyz(base, end_effector, self._condition.reference_point, self._ee_to_cmo_centre)
         self._yaw0 = relative_yaw(base, end_effector)
-        self._delta_p = np.zeros(3)
-        return self._p0.copy()
+        self._delta_p = (0.0, 0.0, 0.0)
+        return np.array(self._p0)
 
     def step(self, base: Pose, end_effector: Pose) -> Twist2D:
         """Algorithm 1 lines 3-12 for one tick: the base twist command in the base frame."""
         if self._p0 is None:
             raise NotZeroedError("DisplacementController.step before zero(): capture p_{b->e,0} with the arm at rest")
         c = self._condition
-        self._delta_p = self.reference_point(base, end_effector) - self._p0
-        v_x, v_y = deadband_velocity((float(self._delta_p[0]), float(self._delta_p[1])), c)
+        x, y, z = reference_point_xyz(base, end_effector, c.reference_point, self._ee_to_cmo_centre)
+        x0, y0, z0 = self._p0
+        self._delta_p = (x - x0, y - y0, z - z0)
+        v_x, v_y = deadband_velocity((x - x0, y - y0), c)
         omega = 0.0
         if c.k_yaw > 0.0:
             d_yaw = wrap_angle(relative_yaw(base, end_effector) - self._yaw0)

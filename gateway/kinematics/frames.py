@@ -182,15 +182,16 @@ class Pose:
     the control tick uses.
     """
 
+    # _p, _q: the values; the rest are computed on first use (unset until then).
     __slots__ = ("_p", "_q", "_r", "_inv", "_pa", "_qa", "_ra")
 
     _p: Vec3
     _q: Quat
-    _r: Rot | None
-    _inv: Pose | None
-    _pa: np.ndarray | None
-    _qa: np.ndarray | None
-    _ra: np.ndarray | None
+    _r: Rot
+    _inv: Pose
+    _pa: np.ndarray
+    _qa: np.ndarray
+    _ra: np.ndarray
 
     def __init__(self, position: np.ndarray | Sequence[float], quaternion: np.ndarray | Sequence[float]) -> None:
         p = _floats(position, 3)
@@ -231,36 +232,40 @@ class Pose:
 
     @property
     def position(self) -> np.ndarray:
-        a = self._pa
-        if a is None:
+        try:
+            return self._pa
+        except AttributeError:
             a = _readonly(self._p)
-            object.__setattr__(self, "_pa", a)
-        return a
+            _set_pa(self, a)
+            return a
 
     @property
     def quaternion(self) -> np.ndarray:
-        a = self._qa
-        if a is None:
+        try:
+            return self._qa
+        except AttributeError:
             a = _readonly(self._q)
-            object.__setattr__(self, "_qa", a)
-        return a
+            _set_qa(self, a)
+            return a
 
     @property
     def rotation_rows(self) -> Rot:
         """The rotation matrix, row-major, as nine floats (computed once per pose)."""
-        r = self._r
-        if r is None:
+        try:
+            return self._r
+        except AttributeError:
             r = _qrot(self._q)
-            object.__setattr__(self, "_r", r)
-        return r
+            _set_r(self, r)
+            return r
 
     @property
     def rotation(self) -> np.ndarray:
-        a = self._ra
-        if a is None:
+        try:
+            return self._ra
+        except AttributeError:
             a = _readonly(self.rotation_rows, (3, 3))
-            object.__setattr__(self, "_ra", a)
-        return a
+            _set_ra(self, a)
+            return a
 
     @property
     def yaw(self) -> float:
@@ -288,14 +293,15 @@ class Pose:
         return Pose._of(self.apply(*other._p), _qmul(self._q, other._q))
 
     def inverse(self) -> Pose:
-        inv = self._inv
-        if inv is None:
+        try:
+            return self._inv
+        except AttributeError:
             px, py, pz = self._p
             rx, ry, rz = self.unrotate(px, py, pz)
             x, y, z, w = self._q
             inv = Pose._of((-rx, -ry, -rz), (-x, -y, -z, w))
-            object.__setattr__(self, "_inv", inv)
-        return inv
+            _set_inv(self, inv)
+            return inv
 
     def transform_point(self, p: np.ndarray) -> np.ndarray:
         """A point given in frame b, expressed in frame a."""
@@ -323,15 +329,14 @@ class Pose:
         return Pose, (self._p, self._q)
 
 
+# The slots' own setters: they bypass Pose.__setattr__ (which refuses every assignment).
+_set_p, _set_q, _set_r, _set_inv, _set_pa, _set_qa, _set_ra = (
+    getattr(Pose, name).__set__ for name in Pose.__slots__)
+
+
 def _init(pose: Pose, p: Vec3, q: Quat) -> None:
-    setter = object.__setattr__
-    setter(pose, "_p", p)
-    setter(pose, "_q", q)
-    setter(pose, "_r", None)
-    setter(pose, "_inv", None)
-    setter(pose, "_pa", None)
-    setter(pose, "_qa", None)
-    setter(pose, "_ra", None)
+    _set_p(pose, p)
+    _set_q(pose, q)
 
 
 @dataclass(frozen=True, slots=True)

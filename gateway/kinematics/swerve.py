@@ -41,7 +41,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
@@ -129,13 +128,24 @@ def equivalent_headings(theta_star: float, speed: float, lo: float, hi: float) -
     return [(theta_star + k * math.pi, speed if k % 2 == 0 else -speed) for k in range(k_min, k_max + 1)]
 
 
-@lru_cache(maxsize=8)
+_FK_MATRICES: dict[int, tuple[SwerveGeometry, np.ndarray]] = {}
+
+
 def _fk_matrix(geometry: SwerveGeometry) -> np.ndarray:
+    """The least-squares matrix of a geometry, computed once per geometry object (hashing the
+    frozen geometry on every call, as a cache keyed on its value would, costs more than the product)."""
+    hit = _FK_MATRICES.get(id(geometry))
+    if hit is not None and hit[0] is geometry:
+        return hit[1]
     rows = []
     for m in geometry.modules:
         rows.append([1.0, 0.0, -m.y])
         rows.append([0.0, 1.0, m.x])
-    return np.linalg.pinv(np.array(rows))
+    matrix = np.linalg.pinv(np.array(rows))
+    if len(_FK_MATRICES) >= 16:
+        _FK_MATRICES.clear()
+    _FK_MATRICES[id(geometry)] = (geometry, matrix)
+    return matrix
 
 
 def forward_kinematics(steer_angles: Sequence[float], wheel_speeds: Sequence[float], geometry: SwerveGeometry) -> Twist2D:
@@ -144,12 +154,14 @@ def forward_kinematics(steer_angles: Sequence[float], wheel_speeds: Sequence[flo
     Used to turn measured (or simulated) module states back into base motion; when the
     modules disagree (one still turning), this is the twist that fits them best.
     """
-    vec = np.empty(2 * len(geometry.modules))
-    for i, (a, s) in enumerate(zip(steer_angles, wheel_speeds, strict=True)):
-        vec[2 * i] = s * math.cos(a)
-        vec[2 * i + 1] = s * math.sin(a)
-    v_x, v_y, omega = _fk_matrix(geometry) @ vec
-    return Twist2D(float(v_x), float(v_y), float(omega))
+    vec: list[float] = []
+    for a, s in zip(steer_angles, wheel_speeds, strict=True):
+        vec.append(s * math.cos(a))
+        vec.append(s * math.sin(a))
+    if len(vec) != 2 * len(geometry.modules):
+        raise ValueError(f"forward_kinematics needs {len(geometry.modules)} modules' angles and speeds, got {len(vec) // 2}")
+    v_x, v_y, omega = (_fk_matrix(geometry) @ np.array(vec)).tolist()
+    return Twist2D(v_x, v_y, omega)
 
 
 def to_odrive(command: SwerveCommand, geometry: SwerveGeometry) -> tuple[OdriveSetpoint, ...]:
