@@ -4,7 +4,8 @@ Run: .venv/bin/python bench/tick.py [--sim-seconds 20] [--repeats 3] [--rate 200
 
 Each repetition runs the unpaced gateway (simulated clock, the real drivers and wire protocols,
 the scripted operator arming and running tasks so the base moves and MRAC adapts) and records
-``TickResult.compute_ns`` of every tick, split by what it spends in: reading each driver, the
+``TickResult.compute_ns`` of every tick (and the thread's CPU time in it, which a busy machine's
+preemptions do not inflate), split by what it spends in: reading each driver, the
 estimate, the health record, the controllers, the supervisor, writing the motors and the
 pressures, and the gateway_state message (built here after every tick, as a command port would
 every ``rate/state_rate`` ticks; its time is reported apart, not inside compute_ns). The
@@ -124,22 +125,26 @@ def one_run(sim_seconds: float, rate: float, seed: int) -> dict[str, Any]:
     # The tick's compute: timed from the world's step to the tick's end via the in_tick flag.
     tick = loop.tick
 
+    cpu = {"ns": 0}
+
     def timed_tick(now_ns: int, dt: float) -> TickResult:
         timer.in_tick = True
+        c0 = time.thread_time_ns()
         try:
             return tick(now_ns, dt)
         finally:
+            cpu["ns"] = time.thread_time_ns() - c0
             timer.in_tick = False
 
     loop.tick = timed_tick  # type: ignore[method-assign]
-    rows: list[tuple[int, int, int, dict[str, int]]] = []  # (compute, state_payload, reference, phases)
+    rows: list[tuple[int, int, int, int, dict[str, int]]] = []  # (compute, cpu, state_payload, reference, phases)
 
     def listener(r: TickResult) -> None:
         t0 = time.perf_counter_ns()
         loop.state_payload(r.decision, r.estimate, r.health, r.t_ns, r.setpoints)
         payload_ns = time.perf_counter_ns() - t0
         if r.decision.state.value == "RUNNING":
-            rows.append((r.compute_ns, payload_ns, _time_reference(), dict(timer.current)))
+            rows.append((r.compute_ns, cpu["ns"], payload_ns, _time_reference(), dict(timer.current)))
         timer.current.clear()
 
     loop.listeners.append(listener)
@@ -154,9 +159,10 @@ def one_run(sim_seconds: float, rate: float, seed: int) -> dict[str, Any]:
     phases = {k: [ph.get(k, 0) for *_, ph in rows] for k in keys}
     return {
         "ticks": len(rows),
-        "compute_us": np.array([c for c, _, _, _ in rows]) / 1e3,
-        "state_payload_us": np.array([s for _, s, _, _ in rows]) / 1e3,
-        "reference_us": np.array([b for _, _, b, _ in rows]) / 1e3,
+        "compute_us": np.array([row[0] for row in rows]) / 1e3,
+        "cpu_us": np.array([row[1] for row in rows]) / 1e3,
+        "state_payload_us": np.array([row[2] for row in rows]) / 1e3,
+        "reference_us": np.array([row[3] for row in rows]) / 1e3,
         "phases_us": {k: np.array(v) / 1e3 for k, v in phases.items()},
     }
 
@@ -179,9 +185,10 @@ def main() -> int:
     print(f"gateway tick at {args.rate:g} Hz, unpaced sim, {args.repeats} x {args.sim_seconds:g} simulated s, "
           f"RUNNING ticks only ({sum(r['ticks'] for r in runs)}):")
     for i, r in enumerate(runs):
-        print(f"  run {i}: compute (us)  {spread(r['compute_us'])}")
+        print(f"  run {i}: compute (us)  {spread(r['compute_us'])};  thread CPU (us) {spread(r['cpu_us'])}")
     print(f"  median over runs: compute p50 {compute:.1f} us = {compute / (1e6 / 200):.1%} of a 200 Hz period, "
           f"{compute / (1e6 / 500):.1%} of a 500 Hz period")
+    print(f"  thread CPU time per tick (not counting time the OS gave to others): p50 {p50('cpu_us'):.1f} us")
     print(f"  baseline (reference workload, same run): p50 {ref:.3f} us; tick / reference = {compute / ref:.0f}x")
     print(f"  gateway_state payload (every {max(1, round(args.rate / 100.0))} ticks, not in compute): "
           f"p50 {p50('state_payload_us'):.1f} us")
@@ -192,7 +199,7 @@ def main() -> int:
         med = statistics.median(float(np.median(r["phases_us"].get(k, np.zeros(1)))) for r in runs)
         print(f"    {k:28s} {med:8.1f}")
     if args.json:
-        out = {"compute_p50_us": compute, "reference_p50_us": ref, "tick_over_reference": compute / ref,
+        out = {"compute_p50_us": compute, "cpu_p50_us": p50("cpu_us"), "reference_p50_us": ref, "tick_over_reference": compute / ref,
                "state_payload_p50_us": p50("state_payload_us"),
                "phases_p50_us": {k: statistics.median(float(np.median(r["phases_us"].get(k, np.zeros(1)))) for r in runs)
                                  for k in names}}
