@@ -122,6 +122,8 @@ class OdriveAxes(MotorAxes):
         self._bus: can.BusABC | None = None
         self._channel = config.channel
         self._period_ns = int(1e9 / config.command_rate_hz)
+        self._heartbeat_timeout_ns = config.heartbeat_timeout_s * 1e9
+        self._encoder_timeout_ns = config.encoder_timeout_s * 1e9
         self._next_send_ns = 0
         self._commanded: dict[str, AxisSetpoint] = {n: AxisSetpoint() for n in self._axes}
         self._rx = self._tx = self._tx_errors = self._ignored = 0
@@ -332,20 +334,19 @@ class OdriveAxes(MotorAxes):
     def _limit(self, ax: _Axis, sp: AxisSetpoint | None, enabled: bool, faults: list[Fault]) -> tuple[AxisSetpoint, bool]:
         """The setpoint actually sent, and whether a limit changed it."""
         cfg = ax.cfg
-        held = self._commanded.get(cfg.name, _STOPPED)
-        position = ax.position
-        if not enabled:
-            return AxisSetpoint(0.0, held.pos if position else None), False
-        if sp is None:
-            return AxisSetpoint(0.0, held.pos if position else None), False
+        if not enabled or sp is None:  # stop: velocity 0, a position axis holds its last position
+            if not ax.position:
+                return _STOPPED, False
+            return AxisSetpoint(0.0, self._commanded.get(cfg.name, _STOPPED).pos), False
         vel, pos, changed = sp.vel, sp.pos, False
         if not math.isfinite(vel):
             faults.append(self.fault(ax.source, "non_finite_command", f"vel={vel!r} replaced by 0"))
             vel, changed = 0.0, True
         if abs(vel) > cfg.vel_limit:
             vel, changed = math.copysign(cfg.vel_limit, vel), True
-        if not position:
-            return AxisSetpoint(vel, None), changed
+        if not ax.position:
+            return (sp if not changed and pos is None else AxisSetpoint(vel, None)), changed
+        held = self._commanded.get(cfg.name, _STOPPED)
         if pos is None:
             pos = held.pos
         elif not math.isfinite(pos):
@@ -467,11 +468,11 @@ class OdriveAxes(MotorAxes):
 
     def _axis_faults(self, ax: _Axis, now: int) -> list[Fault]:
         cfg = self._cfg
-        if not ax.heartbeat_t_ns or now - ax.heartbeat_t_ns > cfg.heartbeat_timeout_s * 1e9:
+        if not ax.heartbeat_t_ns or now - ax.heartbeat_t_ns > self._heartbeat_timeout_ns:
             age = "never" if not ax.heartbeat_t_ns else f"{(now - ax.heartbeat_t_ns) / 1e9:.3f} s ago"
             return [self.fault(ax.source, "heartbeat_lost", f"last heartbeat {age}")]
         faults = []
-        if cfg.encoder_rate_ms and (not ax.encoder_t_ns or now - ax.encoder_t_ns > cfg.encoder_timeout_s * 1e9):
+        if cfg.encoder_rate_ms and (not ax.encoder_t_ns or now - ax.encoder_t_ns > self._encoder_timeout_ns):
             faults.append(self.fault(ax.source, "encoder_stale", "no encoder estimate within encoder_timeout_s"))
         if ax.axis_error:
             err = AxisError(ax.axis_error)

@@ -208,7 +208,7 @@ class MavlinkPressureLink(PressureLink):
             if joint is None:
                 faults.append(self.fault(name, "unknown_joint", f"no joint named {name!r}; ignored"))
                 continue
-            values = tuple(float(v) for v in values)
+            values = tuple(map(float, values))
             if len(values) != self._cfg.chambers:
                 faults.append(self.fault(name, "bad_command", f"{len(values)} pressures for {self._cfg.chambers} chambers; ignored"))
                 continue
