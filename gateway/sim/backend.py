@@ -51,11 +51,11 @@ from gateway.drivers.odrive_sim import OdriveSimulator
 from gateway.drivers.pneumatic import MavlinkPressureLink
 from gateway.drivers.pneumatic_sim import PressureControllerSim
 from gateway.drivers.poses import SimulatedPoseSource
-from gateway.kinematics.frames import Pose, Twist2D
+from gateway.kinematics.frames import Pose, Twist2D, tracker_pose_from_body
 from gateway.kinematics.swerve import forward_kinematics, steer_angle_from_turns, wheel_speed_from_turns
 from gateway.loop import Devices, LoopConfig, Wiring
 from gateway.sim.leader import LeaderAction, SimulatedLeader
-from gateway.sim.plant import PlanarPlant, PlantState, RigidPose
+from gateway.sim.plant import PlanarPlant, PlantState
 from protocols import netft as rdt
 from protocols import odrive_can as oc
 from protocols import pneumatic as pn
@@ -261,8 +261,8 @@ class SimWorld:
             dt = (now_ns - self._last_ns) / 1e9
             self.goal = self.goal_source(now_ns)
             st = self.plant.state
-            cmo = st.cmo_rigid
-            self._action = self.leader.act(self.goal, cmo.position[0], cmo.position[1], cmo.yaw, st.cmo_velocity, now_ns, dt)
+            cmo = st.cmo_pose
+            self._action = self.leader.act(self.goal, cmo.xyz[0], cmo.xyz[1], cmo.yaw, st.cmo_velocity, now_ns, dt)
             force = (self._action.force[0] + self.extra_force[0], self._action.force[1] + self.extra_force[1])
             self.plant.step(self._base_twist(), force, self._action.torque, dt)
         self._last_ns = now_ns if self._last_ns is None else max(self._last_ns, now_ns)
@@ -307,13 +307,13 @@ class SimWorld:
         def source(_t_ns: int) -> Sequence[float]:
             st = self.plant.state
             fx, fy = st.human_force
-            lx, ly, lz = st.cmo_rigid.rotate_into(fx, fy, 0.0)
+            lx, ly, lz = st.cmo_pose.unrotate(fx, fy, 0.0)
             return (share * lx, share * ly, share * lz, 0.0, 0.0, share * st.human_torque)
         return source
 
     def robot_wrench(self, _t_ns: int) -> Sequence[float]:
         st = self.plant.state
-        return (*st.cmo_rigid.rotate_into(st.arm_force[0], st.arm_force[1], 0.0), 0.0, 0.0, 0.0)
+        return (*st.cmo_pose.unrotate(st.arm_force[0], st.arm_force[1], 0.0), 0.0, 0.0, 0.0)
 
     def stiffness_from_pressure(self, mean_kpa: float) -> StiffnessPreset:
         """The arm's stiffness follows its bias pressure: the nearest preset to the mean chamber pressure."""
@@ -389,8 +389,8 @@ class _TrackerFeed:
         self._period_ns = int(1e9 / joint_tracker_hz)
         self._next_ns = 0
         self._latest: dict[str, Pose] = {}
-        self._cmo_trackers = (("cmo_left", RigidPose((0.0, 0.2, 0.05), (0.0, 0.0, 0.0, 1.0))),
-                              ("cmo_right", RigidPose((0.0, -0.2, 0.05), (0.0, 0.0, 0.0, 1.0))))
+        self._cmo_trackers = (("cmo_left", Pose((0.0, 0.2, 0.05), (0.0, 0.0, 0.0, 1.0))),
+                              ("cmo_right", Pose((0.0, -0.2, 0.05), (0.0, 0.0, 0.0, 1.0))))
 
     def update(self, now_ns: int) -> None:
         w = self._world
@@ -398,13 +398,13 @@ class _TrackerFeed:
         st = w.plant.state
         occluded = w.occluded
         latest = self._latest  # a sample taken while nobody read (a driver's wait) is still the newest one
-        base, ee = w.plant.body_tracker_poses()
-        for name, rigid in ((cfg.base_tracker, base), (cfg.ee_tracker, ee)):
+        offsets = cfg.trackers
+        for name, body, offset in ((cfg.base_tracker, st.base_pose, offsets.base), (cfg.ee_tracker, st.ee_pose, offsets.end_effector)):
             if name not in occluded:
-                latest[name] = rigid.to_pose()
+                latest[name] = tracker_pose_from_body(body, offset)
         for name, offset in self._cmo_trackers:
             if name not in occluded:
-                latest[name] = (st.cmo_rigid * offset).to_pose()
+                latest[name] = st.cmo_pose * offset
         if now_ns >= self._next_ns:
             self._next_ns = now_ns + self._period_ns
             for name, tip in zip(cfg.link_trackers, w.plant.joint_tips_in_world(), strict=False):

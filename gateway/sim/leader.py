@@ -82,8 +82,6 @@ class SimulatedLeader:
         self._hold: tuple[float, float, float] | None = None
         self._noise = (0.0, 0.0)
         self._lean = (0.0, 0.0)  # how far past the plan the participant leans after it ends
-        self._goal_pose: Pose | None = None
-        self._goal_xyyaw = (0.0, 0.0, 0.0)
         self._noise_decay: tuple[float, float, float] | None = None  # (dt, a, sqrt(1 - a^2)) of the last step
 
     @property
@@ -92,7 +90,8 @@ class SimulatedLeader:
 
     def step(self, goal: Pose | None, cmo: Pose, cmo_velocity: tuple[float, float, float], now_ns: int, dt: float) -> LeaderAction:
         """The wrench for this tick, given the goal CMO pose (None before the first task)."""
-        return self.act(goal, float(cmo.position[0]), float(cmo.position[1]), cmo.yaw, cmo_velocity, now_ns, dt)
+        x, y, _z = cmo.xyz
+        return self.act(goal, x, y, cmo.yaw, cmo_velocity, now_ns, dt)
 
     def act(self, goal: Pose | None, cx: float, cy: float, cyaw: float, cmo_velocity: tuple[float, float, float],
             now_ns: int, dt: float) -> LeaderAction:
@@ -105,10 +104,7 @@ class SimulatedLeader:
         self._advance_noise(dt)
 
         if goal is not None:
-            if goal is not self._goal_pose:  # a goal is read once: the operator hands the same object every tick
-                self._goal_pose = goal
-                self._goal_xyyaw = (float(goal.position[0]), float(goal.position[1]), goal.yaw)
-            g = self._goal_xyyaw
+            g = (goal.xyz[0], goal.xyz[1], goal.yaw)
             if self._goal is None or math.hypot(g[0] - self._goal[0], g[1] - self._goal[1]) > 1e-3 or abs(wrap_angle(g[2] - self._goal[2])) > 1e-3:
                 self._goal = g
                 self._phase = LeaderPhase.REACTING

@@ -30,16 +30,14 @@ import numpy as np
 
 from gateway.config import ArmGeometry, JointSimParams, PlantParams, StiffnessPreset
 from gateway.kinematics.constant_curvature import arm_forward
-from gateway.kinematics.frames import Pose, Twist2D, wrap_angle, yaw_of
+from gateway.kinematics.frames import Pose, Twist2D, tracker_pose_from_body, wrap_angle
 
 __all__ = ["ArmJointsSim", "PlanarPlant", "PlantState", "TrackerPoses"]
 
-# Plain-float rigid-body algebra. The plant runs every tick of the simulated world, and
-# numpy's per-call overhead on 3-vectors and quaternions was most of its cost; these
-# helpers do the same arithmetic on tuples. Quaternions are (x, y, z, w) as in frames.py,
-# rotation matrices row-major 9-tuples.
+# The arm's inverse kinematics runs its forward model and Jacobian a few times per solve;
+# these plain-float helpers (rotation matrices row-major 9-tuples) keep numpy's per-call
+# overhead on 3-vectors out of it. Poses themselves are ``frames.Pose`` (floats inside).
 Vec3 = tuple[float, float, float]
-Quat = tuple[float, float, float, float]
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]
 Frame = tuple[Mat3, Vec3]  # (rotation, position): T_a_b
 
@@ -49,32 +47,8 @@ def _rot(yaw: float, x: float, y: float) -> tuple[float, float]:
     return c * x - s * y, s * x + c * y
 
 
-def _qmul(a: Sequence[float], b: Sequence[float]) -> Quat:
-    """Hamilton product a ⊗ b (as ``frames.quat_mul``)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz)
-
-
-def _qnormalise(q: Sequence[float]) -> Quat:
-    x, y, z, w = q
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    return (x / n, y / n, z / n, w / n)
-
-
-def _qmatrix(q: Sequence[float]) -> Mat3:
-    """Rotation matrix of a unit quaternion (as ``frames.quat_to_matrix``)."""
-    x, y, z, w = q
-    return (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y))
-
-
-def _mat_quat(m: Mat3) -> Quat:
-    """Quaternion (w >= 0) of a rotation matrix (as ``frames.quat_from_matrix``)."""
+def _mat_quat(m: Mat3) -> tuple[float, float, float, float]:
+    """Quaternion (w >= 0) of a rotation matrix (as ``frames.quat_from_matrix``; Pose normalises it)."""
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
     tr = m00 + m11 + m22
     if tr > 0.0:
@@ -89,8 +63,7 @@ def _mat_quat(m: Mat3) -> Quat:
     else:
         s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
         q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
-    x, y, z, w = _qnormalise(q)
-    return (-x, -y, -z, -w) if w < 0 else (x, y, z, w)
+    return (-q[0], -q[1], -q[2], -q[3]) if q[3] < 0 else q
 
 
 def _mm(a: Mat3, b: Mat3) -> Mat3:
@@ -114,91 +87,20 @@ def _compose(a: Frame, b: Frame) -> Frame:
     return _mm(ra, rb), (pa[0] + q[0], pa[1] + q[1], pa[2] + q[2])
 
 
-def _frame_of(pose: Pose) -> Frame:
-    return _qmatrix(tuple(float(v) for v in pose.quaternion)), tuple(float(v) for v in pose.position)  # type: ignore[return-value]
-
-
-def _pose(position: Sequence[float], quaternion: Sequence[float]) -> Pose:
-    return Pose(np.array(position, dtype=float), np.array(quaternion, dtype=float))
-
-
 @dataclass(frozen=True)
-class RigidPose:
-    """A pose as plain floats, turned into a ``Pose`` only when one is needed."""
-
-    position: Vec3
-    quaternion: Quat  # unit
-
-    @staticmethod
-    def of(pose: Pose) -> RigidPose:
-        return RigidPose(tuple(float(v) for v in pose.position), tuple(float(v) for v in pose.quaternion))  # type: ignore[arg-type]
-
-    def __mul__(self, other: RigidPose) -> RigidPose:
-        """Compose: (T_a_b * T_b_c) = T_a_c (as ``Pose.__mul__``)."""
-        p = self.position
-        q = _mv(_qmatrix(self.quaternion), other.position)
-        return RigidPose((p[0] + q[0], p[1] + q[1], p[2] + q[2]), _qnormalise(_qmul(self.quaternion, other.quaternion)))
-
-    def inverse(self) -> RigidPose:
-        x, y, z, w = self.quaternion
-        p = _mv(_qmatrix((-x, -y, -z, w)), self.position)
-        return RigidPose((-p[0], -p[1], -p[2]), (-x, -y, -z, w))
-
-    def rotate_into(self, x: float, y: float, z: float) -> Vec3:
-        """A world vector expressed in this frame (R^T v)."""
-        r = _qmatrix(self.quaternion)
-        return (r[0] * x + r[3] * y + r[6] * z, r[1] * x + r[4] * y + r[7] * z, r[2] * x + r[5] * y + r[8] * z)
-
-    @property
-    def yaw(self) -> float:
-        return yaw_of(self.quaternion)  # type: ignore[arg-type]
-
-    def to_pose(self) -> Pose:
-        return _pose(self.position, self.quaternion)
-
-
 class PlantState:
-    """Everything a simulated sensor could read, at one instant (world frame unless noted).
+    """Everything a simulated sensor could read, at one instant (world frame unless noted)."""
 
-    The poses are kept as floats (``*_rigid``); the ``Pose`` views are built on first use,
-    as most readers of a tick need only a few numbers of them.
-    """
-
-    __slots__ = ("t_s", "base_rigid", "base_twist", "ee_rigid", "cmo_rigid", "cmo_velocity", "arm_displacement",
-                 "human_force", "human_torque", "arm_force", "_poses")
-
-    def __init__(self, t_s: float, base_rigid: RigidPose, base_twist: Twist2D, ee_rigid: RigidPose, cmo_rigid: RigidPose,
-                 cmo_velocity: tuple[float, float, float], arm_displacement: tuple[float, float, float],
-                 human_force: tuple[float, float], human_torque: float, arm_force: tuple[float, float]) -> None:
-        self.t_s = t_s
-        self.base_rigid = base_rigid
-        self.base_twist = base_twist  # actual, base frame
-        self.ee_rigid = ee_rigid
-        self.cmo_rigid = cmo_rigid  # the CMO centre
-        self.cmo_velocity = cmo_velocity  # (v_x, v_y, yaw rate), world
-        self.arm_displacement = arm_displacement  # end effector from its rest, base frame (x, y, yaw)
-        self.human_force = human_force  # at the handles, world, N
-        self.human_torque = human_torque  # N m about z
-        self.arm_force = arm_force  # the arm on the CMO at the end effector, world, N
-        self._poses: dict[str, Pose] = {}
-
-    def _view(self, name: str, rigid: RigidPose) -> Pose:
-        pose = self._poses.get(name)
-        if pose is None:
-            pose = self._poses[name] = rigid.to_pose()
-        return pose
-
-    @property
-    def base_pose(self) -> Pose:
-        return self._view("base", self.base_rigid)
-
-    @property
-    def ee_pose(self) -> Pose:
-        return self._view("ee", self.ee_rigid)
-
-    @property
-    def cmo_pose(self) -> Pose:
-        return self._view("cmo", self.cmo_rigid)
+    t_s: float
+    base_pose: Pose
+    base_twist: Twist2D  # actual, base frame
+    ee_pose: Pose
+    cmo_pose: Pose  # the CMO centre
+    cmo_velocity: tuple[float, float, float]  # (v_x, v_y, yaw rate), world
+    arm_displacement: tuple[float, float, float]  # end effector from its rest, base frame (x, y, yaw)
+    human_force: tuple[float, float]  # at the handles, world, N
+    human_torque: float  # N m about z
+    arm_force: tuple[float, float]  # the arm on the CMO at the end effector, world, N
 
 
 @dataclass(frozen=True)
@@ -225,13 +127,11 @@ class PlanarPlant:
         r = rest.rotation
         if abs(r[2, 0]) > 1e-6 or abs(r[2, 1]) > 1e-6:
             raise ValueError("PlanarPlant needs an arm rest pose that holds the end effector level (z up)")
-        self._rest_xyz: Vec3 = tuple(float(v) for v in rest.position)  # type: ignore[assignment]  # T_base_ee at rest
-        self._rest_q: Quat = tuple(float(v) for v in rest.quaternion)  # type: ignore[assignment]
-        self._rest_yaw = yaw_of(rest.quaternion)
-        self._ee_to_centre = RigidPose.of(params.cmo.ee_to_centre)
+        self._rest_xyz = rest.xyz  # T_base_ee at rest
+        self._rest_rotation = Pose((0.0, 0.0, 0.0), rest.xyzw)
+        self._rest_yaw = rest.yaw
         self._r_ec = (float(params.cmo.ee_to_centre.position[0]), float(params.cmo.ee_to_centre.position[1]))
         self._r_eh = (float(params.cmo.ee_to_handles.position[0]), float(params.cmo.ee_to_handles.position[1]))
-        self._tracker_inv = (RigidPose.of(params.trackers.base).inverse(), RigidPose.of(params.trackers.end_effector).inverse())
         base = base_pose if base_pose is not None else Pose.identity()
         self._xb, self._yb, self._psib = float(base.position[0]), float(base.position[1]), base.yaw
         self._vx = self._vy = self._w = 0.0  # the base's actual twist, base frame
@@ -341,18 +241,25 @@ class PlanarPlant:
         return self._state
 
     def _read(self) -> PlantState:
-        half = 0.5 * self._psib
-        base = RigidPose((self._xb, self._yb, 0.0), (0.0, 0.0, math.sin(half), math.cos(half)))
+        base = Pose.from_xy_yaw(self._xb, self._yb, self._psib)
         ex, ey = self._ee_xy()
         d_yaw = wrap_angle(self._psic - self._psib - self._rest_yaw)
-        half = 0.5 * (self._psib + d_yaw)
-        ee_q = _qnormalise(_qmul((0.0, 0.0, math.sin(half), math.cos(half)), self._rest_q))
-        ee = RigidPose((ex, ey, self._rest_xyz[2]), ee_q)
-        cmo = ee * self._ee_to_centre
+        ee = Pose.from_xy_yaw(ex, ey, self._psib + d_yaw, z=self._rest_xyz[2]) * self._rest_rotation
+        cmo = ee * self._p.cmo.ee_to_centre
         ax, ay = self._anchor()
         dx, dy = _rot(-self._psib, ex - ax, ey - ay)
-        return PlantState(self._t, base, Twist2D(self._vx, self._vy, self._w), ee, cmo, (self._vxc, self._vyc, self._wc),
-                          (dx, dy, d_yaw), self._force, self._torque, self._arm_force)
+        return PlantState(
+            t_s=self._t,
+            base_pose=base,
+            base_twist=Twist2D(self._vx, self._vy, self._w),
+            ee_pose=ee,
+            cmo_pose=cmo,
+            cmo_velocity=(self._vxc, self._vyc, self._wc),
+            arm_displacement=(dx, dy, d_yaw),
+            human_force=self._force,
+            human_torque=self._torque,
+            arm_force=self._arm_force,
+        )
 
     def _solve(self) -> tuple[list[float], list[float], list[Frame], list[Frame], Frame]:
         """The arm's joint coordinates for the current state, and its frames in the base (IK, warm-started)."""
@@ -365,35 +272,27 @@ class PlanarPlant:
         bases, tips, ee = self._chain.frames(self._x_arm)
         return q, [length * s for length, s in zip(self._p.arm.joint_lengths, scale, strict=True)], bases, tips, ee
 
-    def _in_world(self, frame: Frame) -> RigidPose:
-        base = self._state.base_rigid
+    def _in_world(self, frame: Frame) -> Pose:
         r, p = frame
-        return base * RigidPose(p, _mat_quat(r))
+        return self._state.base_pose * Pose(p, _mat_quat(r))
 
     def joint_tips_in_world(self) -> tuple[Pose, ...]:
         """The tip disk of every joint in the world, where the link trackers sit (solves the arm's joint angles)."""
         _q, _lengths, _bases, tips, _ee = self._solve()
-        return tuple(self._in_world(f).to_pose() for f in tips)
+        return tuple(self._in_world(f) for f in tips)
 
     def tracker_poses(self) -> TrackerPoses:
         """Tracker readings for the current state (solves the arm's joint angles; not free, call when needed)."""
         q, lengths, bases, tips, ee = self._solve()
-        base = self._state.base_rigid
-        inv_base, inv_ee = self._tracker_inv
+        offsets = self._p.trackers
         return TrackerPoses(
-            base=(base * inv_base).to_pose(),
-            end_effector=(self._in_world(ee) * inv_ee).to_pose(),
-            joint_bases=tuple(self._in_world(f).to_pose() for f in bases),
-            joint_tips=tuple(self._in_world(f).to_pose() for f in tips),
+            base=tracker_pose_from_body(self._state.base_pose, offsets.base),
+            end_effector=tracker_pose_from_body(self._in_world(ee), offsets.end_effector),
+            joint_bases=tuple(self._in_world(f) for f in bases),
+            joint_tips=tuple(self._in_world(f) for f in tips),
             q=np.array(q),
             joint_lengths=np.array(lengths),
         )
-
-    def body_tracker_poses(self) -> tuple[RigidPose, RigidPose]:
-        """Where the base and end-effector trackers read now (through their mounting offsets), as floats."""
-        st = self._state
-        inv_base, inv_ee = self._tracker_inv
-        return st.base_rigid * inv_base, st.ee_rigid * inv_ee
 
 
 def _sinc_terms(phi: float) -> tuple[float, float]:
@@ -424,8 +323,8 @@ class _ArmChain:
         self._n = len(arm.joint_lengths)
         self._lengths = tuple(float(v) for v in arm.joint_lengths)
         self._links = tuple(float(v) for v in arm.link_lengths)
-        self._mount = _frame_of(arm.mount)
-        self._tip_to_ee = _frame_of(arm.tip_to_ee)
+        self._mount: Frame = (arm.mount.rotation_rows, arm.mount.xyz)
+        self._tip_to_ee: Frame = (arm.tip_to_ee.rotation_rows, arm.tip_to_ee.xyz)
 
     @staticmethod
     def _joint(u: float, v: float, length: float) -> tuple[Mat3, Vec3, float, float]:
