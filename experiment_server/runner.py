@@ -40,7 +40,8 @@ from experiment_server.export import export_tables
 from experiment_server.gateway_link import (GatewayAcked, GatewayClock, GatewayHealth, GatewayLink, GatewayLost,
                                             GatewayState)
 from experiment_server.session import (OPERATOR_ACTIONS, EventRecord, GatewayCommand, OperatorRecord, Publish,
-                                       SessionEnd, SetBegin, SetEnd, Step, TrialEnd, TrialStart, Event)
+                                       GatewaySeen, SessionEnd, SetBegin, SetEnd, Step, TrialEnd, TrialStart,
+                                       Event)
 from experiment_server.sessions import OpenSession, utc_now, write_json_atomic
 from protocols.codec import Encoder, Message
 from protocols.poses import planar
@@ -135,6 +136,8 @@ class RunnerView:
     ended: bool
     ended_status: str | None
     refusal: str = ""  # the gateway's last refusal of the condition being applied
+    applying: str = ""  # the condition being applied (or re-applied after a restart) and its step
+    gateway_answer: tuple[int, Mapping[str, Any] | None] = (0, None)  # (count, latest) answer to an operator command
     alignment: str = ""  # frame alignment: "" none yet, else how the last one went
 
 
@@ -216,7 +219,7 @@ class Runner:
             self._on_gateway(gev)
         self._health()
         now = self._clock_ns()
-        for st in self.engine.tick(now, self.gateway.latest_cmo()):
+        for st in self.engine.tick(now, self.gateway.latest_cmo(), self._gateway_seen()):
             self._apply(st)
         self._ui(now)
         self.finished = self.engine.ended
@@ -261,7 +264,8 @@ class Runner:
             timer_s=e.timer_seconds(snap, now), completed_trials=snap["completed_trials"],
             headsets=tuple(c.client_id for c in self.headset.clients() if c.live), gateway=self.gateway.health(),
             prompt=e.current_prompt(), ended=e.ended, ended_status=snap["ended_status"],
-            refusal=snap.get("refusal", ""), alignment=self._alignment)
+            refusal=e.change_refusal, applying=e.describe_change(), gateway_answer=e.operator_answer,
+            alignment=self._alignment)
 
     # -- commit, then act --------------------------------------------------------------------
 
@@ -310,8 +314,11 @@ class Runner:
     # -- links -> events -----------------------------------------------------------------------
 
     def _on_headset(self, ev: Any) -> None:
-        if isinstance(ev, (HeadsetConnected, HeadsetRejoined, HeadsetDropped)):
+        if isinstance(ev, (HeadsetConnected, HeadsetRejoined)):
+            self._resend_pending(ev.client_id)
             return  # presence is judged in _health from the live clients
+        if isinstance(ev, HeadsetDropped):
+            return
         if isinstance(ev, ClockEstimated):
             self._clock_offset(ev.client_id, ev.estimate.offset_ns)
         elif isinstance(ev, HeadsetRequest):
@@ -361,6 +368,23 @@ class Runner:
             "client_id": client_id, "file": ALIGNMENT_FILE, "n_points": fit.n_points,
             "rms_residual_m": fit.rms_residual_m, "max_residual_m": fit.max_residual_m,
             "rotation": result["rotation"], "translation": result["translation"]}),)))
+
+    def _resend_pending(self, client_id: str) -> None:
+        """A headset (re)joined: send again what it must act on (docs/protocol.md), the open
+        prompt, and ask it to align the frames while the session has no accepted alignment."""
+        if self.engine.ended:
+            return
+        for topic in ("survey_prompt", "tlx_prompt"):
+            self.headset.resend(topic)
+        if not self._alignment.startswith("aligned"):
+            self.headset.request_alignment(client_id)
+
+    def _gateway_seen(self) -> GatewaySeen | None:
+        """The gateway's latest state, if fresh: the engine judges stops and gateway restarts on it."""
+        health, latest = self.gateway.health(), self.gateway.latest
+        if not health.fresh or latest is None or health.supervisor is None:
+            return None
+        return GatewaySeen(int(latest.payload["tick"]), health.supervisor, health.stop_reasons, health.condition)
 
     def _stored_alignment(self) -> str:
         """What the console shows about an alignment stored by an earlier run of this session."""

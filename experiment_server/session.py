@@ -19,9 +19,23 @@ Rules of this module (the h11 shape):
   until the operator resumes.
 
 Pause: while paused the phase timers (pause countdown, familiarization limit) are frozen and
-only `resume`, `note`, `end_early`, gateway commands, answers and peer events are taken.
-Pausing (or losing the headset or the robot, or a restart) during a task ends that attempt as
-`aborted` with the reason and the task is run again as a new attempt after the countdown.
+only `resume`, `note`, `end_early`, `reapply_condition`, gateway commands, answers and peer
+events are taken. Pausing (or losing the headset or the robot, or a restart) during a task ends
+that attempt as `aborted` with the reason and the task is run again as a new attempt after the
+countdown.
+
+Applying a condition (the `change`): the study's `condition_change` steps, one gateway command
+at a time, each waiting for its ack (asked again every `retry_s` after a refusal or a lost ack),
+and `wait_s` waits. It runs whether or not the session is paused: a pause freezes the
+procedure, not the robot's set-up. Every application starts by clearing a stop the gateway
+latched only because the server's heartbeat was missing (`deadman`); any other stop (an
+operator's e-stop, a fault) waits for the operator's `gateway clear_estop`.
+
+Recovery: after a server restart (`restarted`), a gateway restart (`gateway_reset`: its state
+stream's tick went back) or the operator's `reapply_condition`, in a state where a condition is
+in force (`CONDITION_STATES`), the session pauses and re-applies the condition in the order the
+gateway accepts — clear the deadman stop, the study's steps (set_condition, MRAC settle/freeze,
+zero), arm — and only then does `resume` succeed.
 """
 
 from __future__ import annotations
@@ -40,7 +54,9 @@ from protocols.poses import pose_in_frame
 
 __all__ = [
     "ACTIONS_WHILE_PAUSED",
+    "CONDITION_STATES",
     "GATEWAY_OPERATOR_COMMANDS",
+    "GatewaySeen",
     "OPERATOR_ACTIONS",
     "STATES",
     "TABLE",
@@ -59,11 +75,16 @@ STATES: tuple[str, ...] = (
 # What the operator can do at the console (each is an Event named after the action).
 OPERATOR_ACTIONS: tuple[str, ...] = (
     "consent", "end_familiarization", "confirm_support_removed", "confirm_support_returned",
-    "pause", "resume", "abort_task", "note", "end_early", "gateway",
+    "pause", "resume", "abort_task", "note", "end_early", "gateway", "reapply_condition",
 )
 GATEWAY_OPERATOR_COMMANDS: tuple[str, ...] = ("arm", "disarm", "estop", "clear_estop", "zero", "mrac_settle", "mrac_freeze")
 # Everything else an operator does is refused while the session is paused.
-ACTIONS_WHILE_PAUSED: frozenset[str] = frozenset({"resume", "note", "end_early", "gateway"})
+ACTIONS_WHILE_PAUSED: frozenset[str] = frozenset({"resume", "note", "end_early", "gateway", "reapply_condition"})
+# States in which a condition is in force on the gateway and the robot is in use: a restart
+# (of the server or the gateway) re-applies it there. Elsewhere the next set applies its own.
+CONDITION_STATES: tuple[str, ...] = ("familiarization_setup", "familiarization", "applying_condition",
+                                     "support_removal", "task_pause", "task_go")
+DEADMAN_STOP = "deadman"  # first word of the gateway's stop reason for a missing server heartbeat
 
 TLX_QUESTIONS: dict[str, str] = {
     "mental": "How mentally demanding was the task?",
@@ -86,8 +107,9 @@ class Event:
     `survey_answered` {questionnaire, answers, source, prompt_id?}, `tlx_answered` {set_index,
     ratings, pairwise_choices, source, prompt_id?}, `gateway_ack` {purpose, ok, reason},
     `task_completed` {set_index, task_index, attempt, entered_ns, confirmed_ns, path_length_m},
-    `timer` {timer}, `headset_connected`, `headset_dropped`, `gateway_ready`, `gateway_stopped`
-    {reason}, `restarted`.
+    `timer` {timer}, `change_timer` {timer: retry | settle | check}, `headset_connected`,
+    `headset_dropped`, `gateway_ready`, `gateway_stopped` {reason}, `gateway_reset` {tick, before},
+    `restarted`.
     """
 
     name: str
@@ -96,6 +118,17 @@ class Event:
     @property
     def is_operator(self) -> bool:
         return self.name in OPERATOR_ACTIONS
+
+
+@dataclass(frozen=True)
+class GatewaySeen:
+    """The gateway's latest fresh state, as the runner passes it to `Engine.tick`: whether a
+    stop needs clearing, and (by `tick` going back) whether the gateway process restarted."""
+
+    tick: int
+    supervisor: str
+    stop_reasons: tuple[str, ...] = ()
+    condition: str | None = None
 
 
 # ---------------------------------------------------------------------------------- outputs
@@ -250,20 +283,16 @@ class Row:
 TABLE: tuple[Row, ...] = (
     Row("consent", "consent", "pre_survey", actions=("record_consent",)),
     Row("pre_survey", "survey_answered", "familiarization_setup", actions=("record_survey",)),
-    Row("familiarization_setup", "gateway_ack", "familiarization", guard="change_done"),
+    Row("familiarization_setup", "gateway_ack", "familiarization", guard="change_done", actions=("change_finished",)),
     Row("familiarization_setup", "gateway_ack", "=", guard="change_step_done", actions=("next_change_step",)),
     Row("familiarization_setup", "gateway_ack", "=", guard="change_refused", actions=("retry_later",)),
     Row("familiarization_setup", "gateway_ack", "=", actions=("record_ack",)),
-    Row("familiarization_setup", "timer", "=", guard="retry_due", actions=("send_change_step",)),
-    Row("familiarization_setup", "timer", "=", guard="settled", actions=("next_change_step",)),
     Row("familiarization", "end_familiarization", "applying_condition", actions=("first_set",)),
     Row("familiarization", "timer", "applying_condition", guard="familiarization_over", actions=("first_set",)),
-    Row("applying_condition", "gateway_ack", "support_removal", guard="change_done"),
+    Row("applying_condition", "gateway_ack", "support_removal", guard="change_done", actions=("change_finished",)),
     Row("applying_condition", "gateway_ack", "=", guard="change_step_done", actions=("next_change_step",)),
     Row("applying_condition", "gateway_ack", "=", guard="change_refused", actions=("retry_later",)),
     Row("applying_condition", "gateway_ack", "=", actions=("record_ack",)),
-    Row("applying_condition", "timer", "=", guard="retry_due", actions=("send_change_step",)),
-    Row("applying_condition", "timer", "=", guard="settled", actions=("next_change_step",)),
     Row("support_removal", "confirm_support_removed", "task_pause", guard="participant_ready", actions=("first_task",)),
     Row("task_pause", "timer", "task_go", guard="pause_over"),
     Row("task_go", "task_completed", "task_pause", guard="more_tasks", actions=("complete_trial", "next_task")),
@@ -272,24 +301,34 @@ TABLE: tuple[Row, ...] = (
     Row("task_go", "pause", "task_pause", actions=("abort_trial", "pause")),
     Row("task_go", "headset_dropped", "task_pause", actions=("abort_trial", "pause")),
     Row("task_go", "gateway_stopped", "task_pause", actions=("abort_trial", "pause")),
-    Row("task_go", "restarted", "task_pause", actions=("abort_trial", "pause")),
+    Row("task_go", "restarted", "task_pause", actions=("abort_trial", "pause", "reapply")),
+    Row("task_go", "gateway_reset", "task_pause", actions=("abort_trial", "pause", "reapply")),
+    Row("task_go", "reapply_condition", "task_pause", actions=("abort_trial", "pause", "reapply")),
     Row("task_go", "end_early", "ended", actions=("abort_trial", "end_early")),
     Row("task_pause", "headset_dropped", "=", actions=("pause",)),
     Row("task_pause", "gateway_stopped", "=", actions=("pause",)),
-    Row("task_pause", "restarted", "=", actions=("restart_countdown", "pause")),
+    Row("task_pause", "restarted", "=", actions=("restart_countdown", "pause", "reapply")),
     Row("task_pause", "resume", "=", guard="participant_ready", actions=("resume",)),
     Row("support_return", "confirm_support_returned", "tlx"),
     Row("tlx", "tlx_answered", "applying_condition", guard="more_sets", actions=("record_tlx", "next_set")),
     Row("tlx", "tlx_answered", "post_survey", guard="last_set", actions=("record_tlx",)),
     Row("post_survey", "survey_answered", "ended", actions=("record_survey", "end_completed")),
-    Row("familiarization_setup", "restarted", "=", actions=("send_change_step", "pause")),
-    Row("applying_condition", "restarted", "=", actions=("send_change_step", "pause")),
+    Row("*", "restarted", "=", guard="condition_in_force", actions=("announce", "pause", "reapply")),
     Row("*", "restarted", "=", actions=("announce", "pause")),
+    Row("*", "gateway_reset", "=", guard="condition_in_force", actions=("pause", "reapply")),
+    Row("*", "gateway_reset", "="),
+    Row("*", "reapply_condition", "=", guard="condition_in_force", actions=("pause", "reapply")),
+    Row("*", "gateway_ack", "=", guard="change_done", actions=("change_finished",)),
+    Row("*", "gateway_ack", "=", guard="change_step_done", actions=("next_change_step",)),
+    Row("*", "gateway_ack", "=", guard="change_refused", actions=("retry_later",)),
+    Row("*", "gateway_ack", "=", actions=("record_ack",)),
+    Row("*", "change_timer", "=", guard="retry_due", actions=("send_change_step",)),
+    Row("*", "change_timer", "=", guard="settled", actions=("next_change_step",)),
+    Row("*", "change_timer", "=", guard="check_due", actions=("send_change_step",)),
     Row("*", "pause", "=", actions=("pause",)),
     Row("*", "resume", "=", actions=("resume",)),
     Row("*", "note", "=", actions=("note",)),
     Row("*", "gateway", "=", actions=("operator_gateway_command",)),
-    Row("*", "gateway_ack", "=", actions=("record_ack",)),
     Row("*", "end_early", "ended", actions=("end_early",)),
     Row("*", "headset_connected", "="),
     Row("*", "headset_dropped", "="),
@@ -302,12 +341,14 @@ TABLE: tuple[Row, ...] = (
     Row("ended", "headset_dropped", "="),
     Row("ended", "gateway_ready", "="),
     Row("ended", "gateway_stopped", "="),
+    Row("ended", "gateway_reset", "="),
     Row("ended", "restarted", "="),
 )
 
 _GUARD_LABELS = {
     "change_done": "last step acked", "change_step_done": "step acked", "change_refused": "refused",
-    "retry_due": "retry", "settled": "wait over",
+    "retry_due": "retry", "settled": "wait over", "check_due": "gateway state seen",
+    "condition_in_force": "a condition in force",
     "familiarization_over": "limit reached", "participant_ready": "headset + robot ready",
     "pause_over": "countdown over", "more_tasks": "more tasks", "last_task": "last task",
     "more_sets": "more sets", "last_set": "last set",
@@ -334,8 +375,9 @@ def state_diagram() -> str:
         "Rows with state `*` apply in every state but `ended` that has no row of its own for the",
         "event; a state's own rows are tried in order (the first whose guard holds wins); a target",
         "`=` stays in the state.",
-        "While the session is paused only `resume`, `note`, `end_early`, `gateway`, answers and",
-        "peer events are taken, and the phase timers are frozen.",
+        "While the session is paused only `resume`, `note`, `end_early`, `reapply_condition`, `gateway`,",
+        "answers and peer events are taken, and the phase timers are frozen; applying a condition",
+        "(`change_timer`, the gateway's acks) goes on while paused.",
         "",
     ]
     lines += [f"From every state but `ended`, `{r.event}` leads to `{r.target}` (not drawn)." for r in TABLE
@@ -371,10 +413,10 @@ def _new_context() -> dict[str, Any]:
         "attempts": {},           # "set:task" -> attempts started
         "trial": None,            # the running attempt
         "timer": None,            # {"name", "deadline_ns" (None while paused), "remaining_ns"}
-        "retry_deadline_ns": None,
-        "change_step": 0,         # the step of the study's condition_change being done
-        "pending": None,          # purpose of the gateway command awaited
-        "refusal": "",            # the gateway's last refusal of it (shown to the operator)
+        "change": None,           # the condition being applied on the gateway (Engine._begin_change)
+        "changes": 0,             # applications begun, so an ack of an earlier one is never taken for this one
+        "operator_answers": 0,    # the gateway's answers to operator commands so far
+        "operator_answer": None,  # the latest: {"command", "ok", "reason", "supervisor"}
         "tlx_weights": None,      # weights from the first set's pairwise comparisons (first_set)
         "consent_given": False,
         "completed_trials": 0,
@@ -402,12 +444,14 @@ class Engine:
         self.plan = plan
         self.session_id = session_id
         self.participant_id = participant_id
-        self._ctx: dict[str, Any] = _new_context() if snapshot is None else copy.deepcopy(dict(snapshot))
+        self._ctx: dict[str, Any] = _new_context() if snapshot is None else _upgraded(snapshot)
         if snapshot is not None:
             # Peers are unknown until the runner hears from them again.
             self._ctx["headset_connected"] = False
             self._ctx["gateway_ready"] = False
         self._last_cmo: tuple[float, float, float] | None = None
+        self._gateway: GatewaySeen | None = None  # the latest fresh gateway state (live, not in the snapshot)
+        self._gateway_tick: int | None = None
 
     # -- read side ------------------------------------------------------------------------
 
@@ -440,6 +484,34 @@ class Engine:
             return t["remaining_ns"]
         return max(0, t["deadline_ns"] - now_ns)
 
+    @property
+    def change(self) -> dict[str, Any] | None:
+        """The condition being applied (a copy): steps, the step, the awaited ack's purpose, the refusal."""
+        c = self._ctx["change"]
+        return None if c is None else copy.deepcopy(c)
+
+    @property
+    def awaited_purpose(self) -> str | None:
+        """The purpose of the gateway ack the application waits for, if any."""
+        c = self._ctx["change"]
+        return None if c is None else c["pending"]
+
+    @property
+    def change_refusal(self) -> str:
+        """Why the application cannot go on now (the gateway's refusal, verbatim, or what it waits for)."""
+        c = self._ctx["change"]
+        return "" if c is None else c["refusal"]
+
+    def describe_change(self) -> str:
+        """One line for the operator: what is being applied, why, and the step."""
+        return _describe_change(self._ctx["change"])
+
+    @property
+    def operator_answer(self) -> tuple[int, dict[str, Any] | None]:
+        """(how many answers so far, the latest) of the gateway to the operator's commands."""
+        a = self._ctx["operator_answer"]
+        return self._ctx["operator_answers"], None if a is None else dict(a)
+
     def session_state_payload(self) -> dict[str, Any]:
         c = self._ctx
         return {"session_id": self.session_id, "participant_id": self.participant_id, "state": c["state"],
@@ -470,16 +542,28 @@ class Engine:
         out.records.append(EventRecord("session_started", self.state, {"n_sets": self.plan.n_sets}))
         return Step(True, "", self.state, tuple(out.records), tuple(out.actions))
 
-    def tick(self, now_ns: int, cmo: tuple[float, float, float] | None = None) -> list[Step]:
-        """Time passes: fire due timers. `cmo` is the latest CMO (x, y, yaw), kept for trial starts."""
+    def tick(self, now_ns: int, cmo: tuple[float, float, float] | None = None,
+             gateway: GatewaySeen | None = None) -> list[Step]:
+        """Time passes: fire due timers. `cmo` is the latest CMO (x, y, yaw), kept for trial starts;
+        `gateway` the gateway's latest fresh state (None while it is stale or unknown)."""
         if cmo is not None:
             self._last_cmo = cmo
         steps = []
-        c = self._ctx
-        if c["retry_deadline_ns"] is not None and now_ns >= c["retry_deadline_ns"]:
-            step = self.handle(Event("timer", {"timer": "retry"}), now_ns)
+        if gateway is not None:
+            before, self._gateway_tick = self._gateway_tick, gateway.tick
+            self._gateway = gateway
+            if before is not None and gateway.tick < before:
+                # Its tick counter went back: a new gateway process, which knows no condition.
+                steps.append(self.handle(Event("gateway_reset", {"tick": gateway.tick, "before": before}), now_ns))
+        else:
+            self._gateway = None
+        due = self._change_due(now_ns)
+        if due is not None:
+            step = self.handle(Event("change_timer", {"timer": due}), now_ns)
             if not step.accepted:  # a deadline no row wants any more: drop it rather than fire forever
-                self._ctx["retry_deadline_ns"] = None
+                c = self._ctx["change"]
+                if c is not None:
+                    c["retry_ns"] = c["wait_ns"] = None
             steps.append(step)
         t = self._ctx["timer"]
         if t is not None and t["deadline_ns"] is not None and now_ns >= t["deadline_ns"]:
@@ -488,6 +572,22 @@ class Engine:
                 self._ctx["timer"] = None
             steps.append(step)
         return steps
+
+    def _change_due(self, now_ns: int) -> str | None:
+        """Which timer of the application is due now: retry (a refusal or a lost ack), settle (a
+        wait step is over), check (the gateway's state says how a clearing step goes on)."""
+        c = self._ctx["change"]
+        if c is None:
+            return None
+        if c["retry_ns"] is not None and now_ns >= c["retry_ns"]:
+            return "retry"
+        if c["wait_ns"] is not None and now_ns >= c["wait_ns"]:
+            return "settle"
+        if c["pending"] is None and c["wait_ns"] is None and c["steps"][c["step"]].get("only_after"):
+            outcome, why = self._clear_outcome(c)
+            if outcome != "wait" or why != c["refusal"]:
+                return "check"
+        return None
 
     def handle(self, event: Event, now_ns: int) -> Step:
         """Apply one event; on refusal nothing changes (but a refused operator action is journaled)."""
@@ -504,7 +604,7 @@ class Engine:
             return Step(False, reason, before["state"], records, ())
         if event.is_operator:
             out.records.insert(0, OperatorRecord(event.name, _jsonable(event.args), True, ""))
-        if _visible(before) != _visible(ctx):
+        if _visible(before) != _visible(ctx) or event.name == "restarted":  # a restarted server's cache is empty
             self._ctx = ctx
             out.actions.append(Publish("session_state", self.session_state_payload()))
         self._ctx = ctx
@@ -547,7 +647,7 @@ class Engine:
             ctx["gateway_ready"] = True
         elif name == "gateway_stopped":
             ctx["gateway_ready"] = False
-        elif name != "restarted":
+        elif name not in ("restarted", "gateway_reset"):
             return
         out.records.append(EventRecord(name, ctx["state"], _jsonable(event.args)))
 
@@ -556,16 +656,14 @@ class Engine:
         ctx["state"] = target
         out.records.append(EventRecord("state_changed", target, {"from": source, "to": target}))
         if target == "familiarization_setup":
-            ctx["change_step"] = 0
-            self._a_send_change_step(ctx, None, now_ns, out)
+            self._begin_change(ctx, now_ns, out)
         elif target == "familiarization":
             self._start_timer(ctx, "familiarization", self.study.familiarization_s, now_ns)
         elif target == "applying_condition":
             s = self.plan.sets[ctx["set_index"]]
             ctx["task_index"] = None
             out.records.append(SetBegin(s.set_index, s.condition))
-            ctx["change_step"] = 0
-            self._a_send_change_step(ctx, None, now_ns, out)
+            self._begin_change(ctx, now_ns, out)
         elif target == "task_pause":
             self._start_timer(ctx, "pause", self.study.pause_s, now_ns)
         elif target == "task_go":
@@ -574,14 +672,9 @@ class Engine:
             out.records.append(SetEnd(ctx["set_index"]))
         elif target == "ended":
             ctx["timer"] = None
-            ctx["retry_deadline_ns"] = None
-            ctx["pending"] = None
+            ctx["change"] = None
             ctx["paused"] = False
             ctx["pause_reason"] = ""
-        ctx["refusal"] = ""
-        if target not in ("familiarization_setup", "applying_condition"):
-            ctx["pending"] = None  # the awaited condition ack (if any) came
-            ctx["retry_deadline_ns"] = None
         if source == "familiarization" and target != "familiarization":
             ctx["timer"] = None
         self._announce(ctx, now_ns, out)
@@ -686,25 +779,51 @@ class Engine:
 
     # -- guards: (ok, why not) ------------------------------------------------------------
 
+    def _change_ack(self, ctx: dict[str, Any], e: Event) -> str | None:
+        """How a gateway_ack bears on the application: "done", "refused", or None (not its ack).
+        A refused clear_estop counts as done when the gateway is out of ESTOP anyway."""
+        c = ctx["change"]
+        if c is None or c["pending"] is None or e.args.get("purpose") != c["pending"]:
+            return None
+        if e.args.get("ok"):
+            return "done"
+        step = c["steps"][c["step"]]
+        if step.get("only_after") and e.args.get("supervisor") not in (None, "ESTOP", "UNKNOWN"):
+            return "done"
+        return "refused"
+
     def _last_change_step(self, ctx: dict[str, Any]) -> bool:
-        return ctx["change_step"] + 1 >= len(self.study.condition_change)
+        c = ctx["change"]
+        return c["step"] + 1 >= len(c["steps"])
 
     def _g_change_done(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
-        ok = e.args.get("purpose") == ctx["pending"] and bool(e.args.get("ok")) and self._last_change_step(ctx)
-        return ok, "not the awaited ack"
+        return (self._change_ack(ctx, e) == "done" and self._last_change_step(ctx), "not the awaited ack")
 
     def _g_change_step_done(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
-        ok = e.args.get("purpose") == ctx["pending"] and bool(e.args.get("ok")) and not self._last_change_step(ctx)
-        return ok, "not the awaited ack"
+        return (self._change_ack(ctx, e) == "done" and not self._last_change_step(ctx), "not the awaited ack")
 
     def _g_change_refused(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
-        return (e.args.get("purpose") == ctx["pending"] and not e.args.get("ok"), "not the awaited ack")
+        return (self._change_ack(ctx, e) == "refused", "not the awaited ack")
 
     def _g_retry_due(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
-        return (e.args.get("timer") == "retry" and ctx["pending"] is not None, "no retry due")
+        c = ctx["change"]
+        return (e.args.get("timer") == "retry" and c is not None and c["retry_ns"] is not None, "no retry due")
 
     def _g_settled(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
-        return (e.args.get("timer") == "settle", "not the settling wait")
+        c = ctx["change"]
+        return (e.args.get("timer") == "settle" and c is not None and c["wait_ns"] is not None,
+                "not the settling wait")
+
+    def _g_check_due(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        c = ctx["change"]
+        return (e.args.get("timer") == "check" and c is not None and c["pending"] is None
+                and bool(c["steps"][c["step"]].get("only_after")), "no clearing step waits")
+
+    def _g_condition_in_force(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        if ctx["state"] in CONDITION_STATES:
+            return True, ""
+        return False, (f"no condition is in force in {ctx['state']!r} (the next set's condition is applied "
+                       "after the TLX; the familiarization's after the pre-study survey)")
 
     def _g_familiarization_over(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
         return (e.args.get("timer") == "familiarization", "not the familiarization timer")
@@ -713,6 +832,9 @@ class Engine:
         return (e.args.get("timer") == "pause", "not the pause timer")
 
     def _g_participant_ready(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        c = ctx["change"]
+        if c is not None and c["recovery"]:
+            return False, f"wait: {_describe_change(c)}" + (f" ({c['refusal']})" if c["refusal"] else "")
         if not ctx["gateway_ready"]:
             return False, "the robot is not ready (gateway not armed or not answering); arm it first"
         if not ctx["headset_connected"]:
@@ -803,34 +925,94 @@ class Engine:
                                      str(e.args.get("source", "headset")), now_ns))
 
     def _a_retry_later(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
-        ctx["refusal"] = str(e.args.get("reason", ""))
-        ctx["retry_deadline_ns"] = now_ns + int(self.study.retry_s * 1e9)
+        c = ctx["change"]
+        c["refusal"] = str(e.args.get("reason", ""))
+        c["retry_ns"] = now_ns + int(self.study.retry_s * 1e9)
         out.records.append(EventRecord("condition_refused", ctx["state"],
-                                       {"purpose": ctx["pending"], "reason": str(e.args.get("reason", ""))}))
+                                       {"purpose": c["pending"], "reason": c["refusal"]}))
+
+    def _change_target(self, ctx: dict[str, Any]) -> tuple[str, str, str]:
+        """(target, condition name, why) of the condition in force or being applied in this state."""
+        if ctx["state"] in ("familiarization_setup", "familiarization"):
+            return "familiarization", self.study.familiarization_condition, "familiarization"
+        s = self.plan.sets[ctx["set_index"]]
+        return f"set:{s.set_index}", s.condition, f"set {s.set_index + 1}"
+
+    def _begin_change(self, ctx: dict[str, Any], now_ns: int, out: _Out, *, cause: str = "") -> None:
+        """Start applying the state's condition: clear a deadman stop, the study's steps, and for a
+        recovery (`cause` given) arm at the end. An application already running is replaced."""
+        target, name, why = self._change_target(ctx)
+        steps: list[dict[str, Any]] = [{"command": "clear_estop", "only_after": DEADMAN_STOP}]
+        for st in self.study.condition_change:
+            steps.append({"command": st.command} if st.command is not None else {"wait_s": self.study.change_wait_s(st)})
+        if cause:
+            steps.append({"command": "arm"})
+        ctx["changes"] += 1
+        ctx["change"] = {"serial": ctx["changes"], "target": target, "condition": name, "why": why,
+                         "recovery": bool(cause), "cause": cause, "steps": steps, "step": 0, "pending": None,
+                         "retry_ns": None, "wait_ns": None, "refusal": ""}
+        self._a_send_change_step(ctx, None, now_ns, out)
+
+    def _clear_outcome(self, c: Mapping[str, Any]) -> tuple[str, str]:
+        """A clearing step, judged on the gateway's latest state: ("skip", ""), ("send", "") or
+        ("wait", why). Only a stop latched by the deadman alone is cleared by the server."""
+        g = self._gateway
+        if g is None:
+            if c["recovery"]:
+                return "wait", "waiting for the gateway's state"
+            return "skip", ""  # a refusal of the next step will say if the robot is stopped
+        if g.supervisor != "ESTOP":
+            return "skip", ""
+        reasons = [r for r in g.stop_reasons if r]
+        if reasons and all(r.split(":", 1)[0].strip() == DEADMAN_STOP for r in reasons):
+            return "send", ""
+        return "wait", (f"the robot is stopped ({'; '.join(reasons) or 'ESTOP'}): make it safe, then type "
+                        "`gateway clear_estop`")
 
     def _a_send_change_step(self, ctx: dict[str, Any], e: Event | None, now_ns: int, out: _Out) -> None:
-        """Do the current step of applying the condition: send its command, or start its wait."""
-        if ctx["state"] == "familiarization_setup":
-            target, name, why = "familiarization", self.study.familiarization_condition, "familiarization"
-        else:
-            s = self.plan.sets[ctx["set_index"]]
-            target, name, why = f"set:{s.set_index}", s.condition, f"set {s.set_index}"
-        step = self.study.condition_change[ctx["change_step"]]
-        if step.command is None:
-            ctx["pending"] = None
-            ctx["retry_deadline_ns"] = None
-            self._start_timer(ctx, "settle", self.study.change_wait_s(step), now_ns)
+        """Do the current step of the application: send its command, start its wait, or (a clearing
+        step) skip it or wait for the operator, as the gateway's state says."""
+        c = ctx["change"]
+        while True:
+            step = c["steps"][c["step"]]
+            c["pending"] = None
+            c["retry_ns"] = c["wait_ns"] = None
+            if "wait_s" in step:
+                c["wait_ns"] = now_ns + int(round(step["wait_s"] * 1e9))
+                return
+            if step.get("only_after"):
+                outcome, why = self._clear_outcome(c)
+                if outcome == "skip" and c["step"] + 1 < len(c["steps"]):
+                    c["step"] += 1
+                    c["refusal"] = ""
+                    continue
+                if outcome == "wait":
+                    c["refusal"] = why
+                    return
+            c["pending"] = f"{step['command']}:{c['target']}:{c['serial']}.{c['step']}"
+            c["retry_ns"] = now_ns + int(self.study.retry_s * 1e9)  # also the ack timeout
+            payload = self.study.condition(c["condition"]).to_payload() if step["command"] == "set_condition" else None
+            reason = c["why"] + (f" (after {c['cause']})" if c["recovery"] else "")
+            out.actions.append(GatewayCommand(step["command"], payload, reason, c["pending"]))
             return
-        ctx["timer"] = None
-        ctx["pending"] = f"{step.command}:{target}:{ctx['change_step']}"
-        ctx["retry_deadline_ns"] = now_ns + int(self.study.retry_s * 1e9)  # also the ack timeout
-        payload = self.study.condition(name).to_payload() if step.command == "set_condition" else None
-        out.actions.append(GatewayCommand(step.command, payload, why, ctx["pending"]))
 
     def _a_next_change_step(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
-        ctx["change_step"] += 1
-        ctx["refusal"] = ""
+        c = ctx["change"]
+        c["step"] += 1
+        c["refusal"] = ""
         self._a_send_change_step(ctx, e, now_ns, out)
+
+    def _a_change_finished(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        c = ctx["change"]
+        ctx["change"] = None
+        if c["recovery"]:
+            out.records.append(EventRecord("condition_reapplied", ctx["state"], {
+                "condition": c["condition"], "target": c["target"], "cause": c["cause"]}))
+
+    def _a_reapply(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        causes = {"restarted": "a server restart", "gateway_reset": "a gateway restart",
+                  "reapply_condition": "the operator's reapply"}
+        self._begin_change(ctx, now_ns, out, cause=causes[e.name])
 
     def _a_first_set(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
         ctx["set_index"] = 0
@@ -858,7 +1040,8 @@ class Engine:
     def _a_abort_trial(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
         t = ctx["trial"]
         reasons = {"abort_task": "operator_abort", "pause": "paused", "headset_dropped": "headset_dropped",
-                   "gateway_stopped": "robot_stopped", "restarted": "server_restart", "end_early": "session_ended_early"}
+                   "gateway_stopped": "robot_stopped", "restarted": "server_restart", "end_early": "session_ended_early",
+                   "gateway_reset": "gateway_restart", "reapply_condition": "condition_reapplied"}
         reason = reasons[e.name]
         if e.name == "abort_task" and e.args.get("reason"):
             reason = f"operator_abort: {e.args['reason']}"
@@ -872,11 +1055,12 @@ class Engine:
         if ctx["paused"]:
             if e.name == "pause":
                 raise Refused("the session is already paused")
-            if e.name != "restarted":
+            if e.name not in ("restarted", "gateway_reset"):
                 return
         reasons = {"pause": "paused by the operator", "headset_dropped": "the headset dropped",
                    "gateway_stopped": "the robot stopped", "restarted": "the server restarted; check the "
-                   "headset and the robot, then resume"}
+                   "headset and the robot, then resume", "gateway_reset": "the gateway restarted; check the "
+                   "robot, then resume", "reapply_condition": "the condition is being applied again"}
         ctx["paused"] = True
         ctx["pause_reason"] = reasons[e.name] + (f": {e.args['reason']}" if e.args.get("reason") else "")
         t = ctx["timer"]
@@ -889,6 +1073,9 @@ class Engine:
     def _a_resume(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
         if not ctx["paused"]:
             raise Refused("the session is not paused")
+        c = ctx["change"]
+        if c is not None and c["recovery"] and ctx["state"] not in ("familiarization_setup", "applying_condition"):
+            raise Refused(f"wait: {_describe_change(c)}" + (f" ({c['refusal']})" if c["refusal"] else ""))
         ctx["paused"] = False
         ctx["pause_reason"] = ""
         t = ctx["timer"]
@@ -911,6 +1098,11 @@ class Engine:
         out.actions.append(GatewayCommand(cmd, None, "operator", f"operator:{cmd}"))
 
     def _a_record_ack(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        if str(e.args.get("purpose", "")).startswith("operator:"):
+            ctx["operator_answers"] += 1
+            ctx["operator_answer"] = {"command": str(e.args.get("command", "")), "ok": bool(e.args.get("ok")),
+                                      "reason": str(e.args.get("reason", "")),
+                                      "supervisor": str(e.args.get("supervisor", ""))}
         out.records.append(EventRecord("gateway_ack", ctx["state"], _jsonable(e.args)))
 
     def _a_announce(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
@@ -923,6 +1115,31 @@ class Engine:
     def _a_end_completed(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
         ctx["ended_status"] = "completed"
         out.records.append(SessionEnd("completed"))
+
+
+def _describe_change(c: Mapping[str, Any] | None) -> str:
+    """One line for the operator: what is being applied, why, and the step."""
+    if c is None:
+        return ""
+    step = c["steps"][c["step"]]
+    what = step.get("command") or f"wait {step['wait_s']:g} s"
+    if step.get("only_after") == DEADMAN_STOP:
+        what = "clear the deadman stop"
+    head = f"applying {c['condition']} ({c['why']})"
+    if c["recovery"]:
+        head = f"re-applying {c['condition']} ({c['why']}) after {c['cause']}"
+    return f"{head}: step {c['step'] + 1}/{len(c['steps'])} {what}"
+
+
+def _upgraded(snapshot: Mapping[str, Any]) -> dict[str, Any]:
+    """A snapshot written by an earlier version, with today's keys: a condition being applied
+    then is applied again from its first step (the `restarted` event does that)."""
+    ctx = copy.deepcopy(dict(snapshot))
+    for key in ("retry_deadline_ns", "change_step", "pending", "refusal"):
+        ctx.pop(key, None)
+    for key, value in _new_context().items():
+        ctx.setdefault(key, value)
+    return ctx
 
 
 def _visible(ctx: Mapping[str, Any]) -> tuple[Any, ...]:

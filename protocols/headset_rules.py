@@ -9,6 +9,11 @@ from __future__ import annotations
 NOT_WELCOMED = "not_welcomed: send hello first"
 """`ack.reason` refusing a request from a connection that has not been welcomed: say hello again."""
 
+ALIGNMENT_NEEDED = "alignment_needed: the session has no frame alignment; touch the CMO's corners and send them"
+"""`alignment_result.reason` (with `ok: false`) of a result that answers no `alignment_points`: the
+server asks for the frames' alignment. Sent to each headset that (re)joins while the session has
+no accepted alignment; the headset collects the pairs and sends `alignment_points`."""
+
 HELLO_RETRY_MS = 1000
 """A client repeats `hello` this often until `welcome` arrives."""
 

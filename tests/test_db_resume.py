@@ -15,7 +15,7 @@ import experiment_server.sessions as sessions_mod
 from experiment_server.db import DbError, StudyDb
 from experiment_server.export import export_tables
 from experiment_server.participants import ParticipantError, check_participant_id, new_participant_id, withdraw
-from experiment_server.session import Event, SessionEnd, TrialEnd
+from experiment_server.session import Event, GatewaySeen, SessionEnd, TrialEnd
 from experiment_server.sessions import SessionError, SessionLock, create_session, open_db, open_session, utc_now
 from experiment_server.study import load_study
 
@@ -45,6 +45,7 @@ class Steps:
         self.db, self.opened = db, opened
         self.engine = opened.engine()
         self.now = 100 * S
+        self.gateway = None  # what tick() is told of the gateway's state
 
     def do(self, name: str, **args):
         self.now += 1_000_000
@@ -59,15 +60,14 @@ class Steps:
 
     def wait(self, seconds: float) -> None:
         self.now += int(seconds * S)
-        for st in self.engine.tick(self.now, (0.0, 0.0, 0.0)):
+        for st in self.engine.tick(self.now, (0.0, 0.0, 0.0), self.gateway):
             self.commit(st)
 
     def apply_condition(self, study) -> None:
         """Ack every gateway command of the condition change and let its waits pass."""
-        state = self.engine.state
-        while self.engine.state == state:
-            if self.engine.snapshot()["pending"] is not None:
-                assert self.do("gateway_ack", purpose=self.engine.snapshot()["pending"], ok=True).accepted
+        while self.engine.change is not None:
+            if self.engine.awaited_purpose is not None:
+                assert self.do("gateway_ack", purpose=self.engine.awaited_purpose, ok=True).accepted
             else:
                 self.wait(study.pause_s)
 
@@ -169,6 +169,8 @@ def test_resume_from_the_database_restarts_the_running_task_as_a_new_attempt(env
     st2 = Steps(db, reopened)
     assert st2.engine.state == "task_go"
     assert st2.do("restarted").accepted
+    st2.gateway = GatewaySeen(1, "DISARMED")  # the condition is applied again before the session goes on
+    st2.apply_condition(study)
     st2.do("headset_connected")
     st2.do("gateway_ready")
     assert st2.do("resume").accepted

@@ -14,11 +14,14 @@ import pytest
 from experiment_server.completion import CompletionDetector, GoalPose, within_tolerance
 from experiment_server.plan import make_plan
 from experiment_server.session import (
+    CONDITION_STATES,
     STATES,
     TABLE,
     Engine,
     Event,
+    EventRecord,
     GatewayCommand,
+    GatewaySeen,
     OperatorRecord,
     Publish,
     SessionEnd,
@@ -52,6 +55,8 @@ class Driver:
         self.engine = Engine(study, self.plan, session_id="S-1", participant_id=participant)
         self.now = 10 * S
         self.steps: list[Step] = [self.engine.start(self.now)]
+        self.gateway: GatewaySeen | None = None  # what tick() is told of the gateway's state
+        self.gateway_tick = 1000
 
     def _check(self, step: Step) -> Step:
         for a in step.actions:
@@ -69,11 +74,19 @@ class Driver:
 
     def wait(self, seconds: float) -> list[Step]:
         self.now += int(seconds * S)
-        return [self._check(s) for s in self.engine.tick(self.now, (0.0, 0.0, 0.0))]
+        if self.gateway is not None:
+            self.gateway_tick += 1
+            self.gateway = GatewaySeen(self.gateway_tick, self.gateway.supervisor, self.gateway.stop_reasons,
+                                       self.gateway.condition)
+        return [self._check(s) for s in self.engine.tick(self.now, (0.0, 0.0, 0.0), self.gateway)]
 
-    def ack_condition(self, ok: bool = True, reason: str = "") -> Step:
+    def ack_condition(self, ok: bool = True, reason: str = "", supervisor: str = "RUNNING") -> Step:
         """Ack the gateway command the engine waits for."""
-        return self.do("gateway_ack", purpose=self.engine.snapshot()["pending"], ok=ok, reason=reason)
+        return self.do("gateway_ack", purpose=self.engine.awaited_purpose, ok=ok, reason=reason,
+                       supervisor=supervisor)
+
+    def sent(self, step: Step) -> list[str]:
+        return [a.command for a in step.actions if isinstance(a, GatewayCommand)]
 
     def apply_condition(self) -> list[GatewayCommand]:
         """Ack every step of the study's condition_change (and let its waits pass); the commands sent."""
@@ -81,7 +94,7 @@ class Driver:
         assert state in ("familiarization_setup", "applying_condition")
         sent = []
         while self.engine.state == state:
-            if self.engine.snapshot()["pending"] is not None:
+            if self.engine.awaited_purpose is not None:
                 step = self.ack_condition()
             else:
                 steps = self.wait(self.study.pause_s)  # longer than the scaled settling wait
@@ -221,7 +234,7 @@ def test_a_refused_condition_is_sent_again_after_the_retry_time(study):
     assert sent[0].condition == d.study.condition(d.plan.sets[0].condition).to_payload()
     assert d.ack_condition(ok=False, reason="refused: base is moving (0.3 m/s)").accepted
     assert d.engine.state == "applying_condition"
-    assert "base is moving" in d.engine.snapshot()["refusal"]  # the console shows why it waits
+    assert "base is moving" in d.engine.change_refusal  # the console shows why it waits, verbatim
     assert d.wait(study.retry_s / 2) == []
     steps = d.wait(study.retry_s)
     again = [a for s in steps for a in s.actions if isinstance(a, GatewayCommand)]
@@ -230,7 +243,7 @@ def test_a_refused_condition_is_sent_again_after_the_retry_time(study):
     assert d.do("gateway_ack", purpose="operator:arm", ok=True).accepted
     assert d.engine.state == "applying_condition"
     d.apply_condition()
-    assert d.engine.state == "support_removal" and d.engine.snapshot()["refusal"] == ""
+    assert d.engine.state == "support_removal" and d.engine.change is None and d.engine.change_refusal == ""
 
 
 def test_a_condition_is_applied_step_by_step_as_the_study_says(study):
@@ -245,22 +258,27 @@ def test_a_condition_is_applied_step_by_step_as_the_study_says(study):
     assert sent[0].condition == study.condition(study.familiarization_condition).to_payload()
     assert all(a.condition is None for a in sent[1:])
     assert d.engine.state == "familiarization"
-    # a stale ack of an earlier step, and the settling wait frozen by a pause
+    # a stale ack of an earlier step, and the settling wait going on while the session is paused
     d.do("end_familiarization")
-    set_ack = d.engine.snapshot()["pending"]
+
+    def current() -> str:
+        c = d.engine.change
+        return c["steps"][c["step"]].get("command") or "wait"
+
+    assert current() == "set_condition"
+    set_ack = d.engine.awaited_purpose
     d.ack_condition()
     assert d.do("gateway_ack", purpose=set_ack, ok=True).accepted  # repeated: recorded, ignored
-    assert d.engine.snapshot()["change_step"] == 1
+    assert current() == "mrac_settle"
     d.ack_condition()
-    assert d.engine.snapshot()["pending"] is None  # waiting for the arm to settle
+    assert current() == "wait" and d.engine.awaited_purpose is None  # waiting for the arm to settle
     d.do("pause")
     d.wait(10 * study.pause_s)
-    assert d.engine.snapshot()["change_step"] == 2
-    d.do("resume")
-    d.wait(study.pause_s)
-    assert d.engine.snapshot()["change_step"] == 3
-    d.apply_condition()
-    assert d.engine.state == "support_removal"
+    assert current() == "mrac_freeze"  # a pause freezes the procedure, not the robot's set-up
+    d.ack_condition()
+    d.ack_condition()
+    assert d.engine.state == "support_removal" and d.engine.paused
+    assert d.do("resume").accepted
 
 
 def test_abort_keeps_the_attempt_and_runs_the_task_again(study):
@@ -412,7 +430,26 @@ def test_first_set_weights_score_every_later_set(study):
     assert r1.raw_score == pytest.approx(35.0)
 
 
-def test_restart_mid_task_makes_a_new_attempt_after_resume(study):
+DEADMAN = ("deadman: no heartbeat from the experiment server for 200 ms",)
+
+
+def reapply(d: Driver) -> list[str]:
+    """Let a recovery run to its end against a gateway that accepts everything; the commands sent."""
+    sent: list[str] = []
+    while d.engine.change is not None and d.engine.change["recovery"]:
+        if d.engine.awaited_purpose is not None:
+            command = d.engine.awaited_purpose.split(":")[0]
+            step = d.ack_condition(supervisor="DISARMED" if command == "clear_estop" else "ARMED")
+        else:
+            steps = d.wait(d.study.pause_s)
+            assert steps, "the recovery does not go on"
+            step = steps[-1]
+        assert step.accepted
+        sent += d.sent(step)
+    return sent
+
+
+def test_restart_mid_task_makes_a_new_attempt_after_the_condition_is_applied_again(study):
     d = Driver(study)
     d.to_support_removal()
     d.do("confirm_support_removed")
@@ -427,29 +464,123 @@ def test_restart_mid_task_makes_a_new_attempt_after_resume(study):
     assert step.accepted and e2.paused and e2.state == "task_pause"
     ends = [r for r in step.records if isinstance(r, TrialEnd)]
     assert [(e.attempt, e.status, e.reason) for e in ends] == [(running["attempt"], "aborted", "server_restart")]
-    assert not d.do("resume").accepted  # peers unknown after a restart
+    assert d.sent(step) == []  # the deadman stop is cleared only once the gateway's state says it is one
+    assert "waiting for the gateway's state" in e2.change_refusal
     d.ready()
-    assert d.do("resume").accepted
+    refused = d.do("resume")
+    assert not refused.accepted and "re-applying" in refused.reason and "after a server restart" in refused.reason
+    # the gateway latched its deadman while the server was away: the server clears it, then re-applies
+    d.gateway = GatewaySeen(1, "ESTOP", DEADMAN, "B")
+    assert reapply(d) == ["clear_estop", "set_condition", "mrac_settle", "mrac_freeze", "zero", "arm"]
+    assert [r.event for r in d.records(EventRecord)].count("condition_reapplied") == 1
+    assert e2.paused and d.do("resume").accepted
     again = d.go()
     assert (again["task_index"], again["attempt"]) == (running["task_index"], running["attempt"] + 1)
 
 
-def test_restart_while_applying_a_condition_sends_it_again(study):
+def test_restart_while_applying_a_condition_applies_it_again_and_arms(study):
     d = Driver(study)
     d.do("consent")
     d.do("survey_answered", questionnaire="pre", answers=d.answers("pre"))
     d.apply_condition()
     d.do("end_familiarization")
+    d.ack_condition()  # set_condition acked; killed while mrac_settle is on its way
     e2 = Engine(study, d.plan, session_id="S-1", participant_id="P-TEST01", snapshot=d.engine.snapshot())
     d.engine = e2
+    d.gateway = GatewaySeen(1, "ESTOP", DEADMAN, "B")
     step = d.do("restarted")
-    assert [a.command for a in step.actions if isinstance(a, GatewayCommand)] == ["set_condition"]
-    d.ack_condition()
-    d.ack_condition()  # mrac_settle: then the settling wait, frozen while paused
-    assert d.wait(10 * study.pause_s) == [] and e2.state == "applying_condition"
+    assert step.accepted and e2.paused and e2.state == "applying_condition"
+    d.wait(0.001)
+    c = e2.change
+    assert c["recovery"] and [st.get("command") for st in c["steps"]] == [
+        "clear_estop", "set_condition", "mrac_settle", None, "mrac_freeze", "zero", "arm"]
+    # the settling wait runs while paused: nothing waits for a resume the operator cannot give yet
+    reapply(d)
+    assert e2.state == "support_removal" and e2.paused
+    d.ready()
     assert d.do("resume").accepted
-    d.apply_condition()
-    assert e2.state == "support_removal"
+    assert d.do("confirm_support_removed").accepted
+
+
+def test_a_stop_the_server_did_not_cause_waits_for_the_operator(study):
+    d = Driver(study)
+    d.to_support_removal()
+    d.engine = Engine(study, d.plan, session_id="S-1", participant_id="P-TEST01", snapshot=d.engine.snapshot())
+    d.gateway = GatewaySeen(1, "ESTOP", ("operator_estop: operator", *DEADMAN), "B")
+    d.do("restarted")
+    assert [d.sent(st) for st in d.wait(0.001)] == [[]]
+    assert "make it safe, then type `gateway clear_estop`" in d.engine.change_refusal
+    assert "operator_estop" in d.engine.change_refusal
+    assert d.wait(study.pause_s) == []  # said once; nothing is sent while the stop is latched
+    # the operator clears it; the server sees the gateway out of ESTOP and goes on
+    assert d.sent(d.do("gateway", command="clear_estop")) == ["clear_estop"]
+    d.gateway = GatewaySeen(1, "DISARMED", (), "B")
+    assert [c for st in d.wait(0.001) for c in d.sent(st)] == ["set_condition"]
+
+
+def test_a_refused_clear_counts_as_done_when_the_gateway_is_out_of_estop(study):
+    d = Driver(study)
+    d.to_support_removal()
+    d.gateway = GatewaySeen(1, "ESTOP", DEADMAN, "B")
+    assert d.do("reapply_condition").accepted and d.engine.paused
+    d.wait(0.001)
+    assert d.engine.awaited_purpose.startswith("clear_estop:")
+    # the operator's own clear_estop got there first: the server's is refused, the gateway is DISARMED
+    step = d.ack_condition(ok=False, reason="refused: clear_estop is not allowed in DISARMED", supervisor="DISARMED")
+    assert d.sent(step) == ["set_condition"]
+
+
+def test_a_gateway_restart_mid_task_aborts_and_applies_the_condition_again(study):
+    d = Driver(study)
+    d.to_support_removal()
+    d.gateway = GatewaySeen(5000, "RUNNING", (), "B")
+    d.do("confirm_support_removed")
+    running = d.go()
+    d.gateway = GatewaySeen(3, "DISARMED", (), None)  # its tick went back: a new gateway process
+    d.gateway_tick = 3
+    steps = d.wait(0.001)
+    assert d.engine.state == "task_pause" and d.engine.paused
+    ends = [r for st in steps for r in st.records if isinstance(r, TrialEnd)]
+    assert [(e.attempt, e.reason) for e in ends] == [(running["attempt"], "gateway_restart")]
+    assert [c for st in steps for c in d.sent(st)] == ["set_condition"]  # not in ESTOP: nothing to clear
+    assert "gateway restart" in d.engine.describe_change()
+    assert reapply(d) == ["mrac_settle", "mrac_freeze", "zero", "arm"]
+    assert d.do("resume").accepted
+    assert d.go()["attempt"] == running["attempt"] + 1
+
+
+def test_reapply_is_refused_where_no_condition_is_in_force(study):
+    d = Driver(study)
+    step = d.do("reapply_condition")
+    assert not step.accepted and "no condition is in force in 'consent'" in step.reason
+    _to_tlx(d)
+    step = d.do("reapply_condition")
+    assert not step.accepted and "after the TLX" in step.reason
+    assert set(CONDITION_STATES) < set(STATES)
+
+
+def test_the_gateway_answer_to_an_operator_command_is_kept_verbatim(study):
+    d = Driver(study)
+    assert d.engine.operator_answer == (0, None)
+    step = d.do("gateway", command="arm")
+    assert step.accepted and d.sent(step) == ["arm"]
+    reason = "refused: cannot arm: no condition set (send set_condition first)"
+    d.do("gateway_ack", purpose="operator:arm", command="arm", ok=False, reason=reason, supervisor="DISARMED")
+    n, answer = d.engine.operator_answer
+    assert n == 1 and answer == {"command": "arm", "ok": False, "reason": reason, "supervisor": "DISARMED"}
+
+
+def test_a_snapshot_of_an_earlier_version_resumes(study):
+    d = Driver(study)
+    d.do("consent")
+    d.do("survey_answered", questionnaire="pre", answers=d.answers("pre"))
+    old = d.engine.snapshot()
+    for key in ("change", "changes", "operator_answers", "operator_answer"):
+        old.pop(key)
+    old.update({"retry_deadline_ns": 5, "change_step": 1, "pending": "mrac_settle:familiarization:1", "refusal": ""})
+    e2 = Engine(study, d.plan, session_id="S-1", participant_id="P-TEST01", snapshot=old)
+    d.engine = e2
+    assert d.do("restarted").accepted and e2.change["recovery"]
 
 
 def test_restart_in_the_tlx_asks_again_with_a_new_prompt(study):

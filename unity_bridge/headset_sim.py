@@ -11,7 +11,13 @@ Prompts (tlx_prompt, survey_prompt) are answered by a policy: `ScriptedPolicy` (
 deterministic, optional fixed answers from a script file) or `StdinPolicy` (typed).
 
 Frame alignment as the app does it: `send_alignment(pairs)` sends (tracking point, headset
-point) pairs as `alignment_points`; the server's `alignment_result` lands in `replies`.
+point) pairs as `alignment_points`; the server's `alignment_result` lands in `replies`. An
+`alignment_result` refusing with ALIGNMENT_NEEDED is the server asking for an alignment (on
+every (re)join while the session has none): `alignment_requested` is then set, and
+`comanip headset-sim --align` sends its pairs again.
+
+After a server restart (a `not_welcomed` ack), an answer the old server never acked is sent
+again once welcomed, as the Unity app's answer queue does.
 `cmo_corners` gives the CMO top's corners at a tracked pose (the app's AddAlignmentCorner) and
 `SIM_ALIGNMENT.pairs` where a headset whose tracking space is that known transform away would
 see them, with noise (`--align`).
@@ -38,7 +44,7 @@ from typing import Any, Callable, Protocol, Sequence, TextIO
 import zmq
 
 from protocols.codec import PROTOCOL_VERSION, Encoder, Inbox, Message, encode_message
-from protocols.headset_rules import HELLO_RETRY_MS, NOT_WELCOMED, SERVER_SILENT_MS
+from protocols.headset_rules import ALIGNMENT_NEEDED, HELLO_RETRY_MS, NOT_WELCOMED, SERVER_SILENT_MS
 from protocols.links import HEADSET_REQUEST_PORT, HEADSET_STREAM_PORT, parse_endpoint
 from protocols.poses import yaw_quaternion
 from protocols.timebase import Timebase, wall_seconds
@@ -355,6 +361,7 @@ class HeadsetSim:
         self.sent: dict[int, Message] = {}
         self.send_failures = 0
         self.connections = 0
+        self.alignment_requested = False  # the server asked for the frames' alignment (ALIGNMENT_NEEDED)
         self._answered: set[tuple[str, str]] = set()
         self._answer_seq: dict[int, Message] = {}
         self._heartbeat_ns = 250_000_000
@@ -538,6 +545,8 @@ class HeadsetSim:
                 self.pongs.append((msg, t_recv))
             else:
                 self.replies.append(msg)
+                if msg.type == "alignment_result" and not p["ok"] and p["reason"].startswith(ALIGNMENT_NEEDED[:16]):
+                    self.alignment_requested = True
                 self._say(f"{msg.type}: {json.dumps(p, sort_keys=True)}")
 
     def _on_welcome(self, msg: Message, now: int) -> None:
@@ -561,6 +570,9 @@ class HeadsetSim:
                 self._say("server does not know us (it restarted or dropped us): saying hello again")
             self.welcomed = False
             self._next_hello_ns = self._clock_ns()
+            unheard = self._answer_seq.pop(p["ack_seq"], None)
+            if unheard is not None:  # never reached the session: answer it again once welcomed
+                self._answered.discard((unheard.type, unheard.payload["prompt_id"]))
             return
         answered = self._answer_seq.pop(p["ack_seq"], None)
         if answered is not None and not p["ok"]:
@@ -673,7 +685,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="exit (with goodbye) once session_state says the session ended")
     parser.add_argument("--fps", type=float, default=72.0, help="frames per second (default 72, the Quest's)")
     parser.add_argument("--align", action="store_true",
-                        help="once welcomed, send the CMO's four corners as alignment pairs of a headset space "
+                        help="once welcomed, and again whenever the server asks, send the CMO's four corners as "
+                             "alignment pairs of a headset space "
                              f"turned {SIM_ALIGNMENT.yaw_deg:g} deg and moved {SIM_ALIGNMENT.translation} m")
     parser.add_argument("--align-noise-m", type=float, default=0.002, metavar="M",
                         help="with --align: noise per axis on the headset points (default 0.002 m; "
@@ -737,6 +750,9 @@ def run(args: argparse.Namespace) -> int:
                 break
             if sim.welcomed and welcomed_at is None:
                 welcomed_at = now
+            if sim.welcomed and args.align and sim.alignment_requested:
+                sim.alignment_requested = False  # the server has no alignment (it restarted, or ours was lost)
+                aligned = False
             if sim.welcomed and not aligned:
                 cmo = sim.latest.get("cmo_pose")
                 pairs = SIM_ALIGNMENT.pairs(cmo_corners(cmo.message.payload if cmo else None), args.align_noise_m,

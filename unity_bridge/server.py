@@ -36,7 +36,7 @@ import zmq
 from protocols.clock import ClockEstimate, ClockSample, best_estimate, clock_sample
 from protocols.codec import (SUPPORTED_VERSIONS, Encoder, Inbox, Message, VersionMismatch, encode_message,
                              negotiate_version)
-from protocols.headset_rules import NOT_WELCOMED
+from protocols.headset_rules import ALIGNMENT_NEEDED, NOT_WELCOMED
 from protocols.schema import message_types
 from protocols.timebase import wall_seconds
 from protocols.transport import (AllowListAuthenticator, SocketMonitor, bind, frame_fd, make_socket,
@@ -264,6 +264,23 @@ class HeadsetLink:
     def retract(self, type_name: str) -> None:
         """Stop replaying a topic to late joiners (e.g. a prompt that has been answered)."""
         self._cache.pop(type_name, None)
+
+    def resend(self, type_name: str) -> bool:
+        """Send a topic's cached (current) message again, unchanged (same seq), to every subscriber:
+        what a headset that rejoined must act on. False if nothing is cached for it."""
+        entry = self._cache.get(type_name)
+        if entry is None:
+            return False
+        self._xpub.send_multipart([entry[0], entry[1]], flags=zmq.NOBLOCK)
+        self._lvc_replays += 1
+        return True
+
+    def request_alignment(self, client_id: str) -> bool:
+        """Ask one headset to align the frames: an `alignment_result` refusing with ALIGNMENT_NEEDED
+        that answers no `alignment_points` (docs/protocol.md). False if it could not be sent."""
+        return self.reply(client_id, "alignment_result", {
+            "ok": False, "reason": ALIGNMENT_NEEDED, "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+            "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rms_residual_m": 0.0, "max_residual_m": 0.0})
 
     def ack(self, client_id: str, message: Message, ok: bool, reason: str = "") -> bool:
         """Answer a HeadsetRequest. An accepted answer to the cached prompt retracts that prompt,
@@ -581,5 +598,5 @@ class HeadsetLink:
 
 
 __all__ = ["HeadsetLink", "HeadsetConnected", "HeadsetDropped", "HeadsetRejoined", "HeadsetRefused",
-           "HeadsetRequest", "ClockEstimated", "HeadsetEvent", "LinkStats", "ClientInfo", "NOT_WELCOMED",
-           "stream_types", "request_types", "reply_types"]
+           "HeadsetRequest", "ClockEstimated", "HeadsetEvent", "LinkStats", "ClientInfo", "ALIGNMENT_NEEDED",
+           "NOT_WELCOMED", "stream_types", "request_types", "reply_types"]
