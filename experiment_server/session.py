@@ -28,13 +28,15 @@ Applying a condition (the `change`): the study's `condition_change` steps, one g
 at a time, each waiting for its ack (asked again every `retry_s` after a refusal or a lost ack),
 and `wait_s` waits. It runs whether or not the session is paused: a pause freezes the
 procedure, not the robot's set-up. Every application starts by clearing a stop the gateway
-latched only because the server's heartbeat was missing (`deadman`); any other stop (an
-operator's e-stop, a fault) waits for the operator's `gateway clear_estop`.
+latched only because of the server itself (`SERVER_STOPS`: its heartbeat missing, its link
+closed, its loop stalled); any other stop (an operator's e-stop, a fault) waits for the
+operator's `gateway clear_estop`.
 
 Recovery: after a server restart (`restarted`), a gateway restart (`gateway_reset`: its state
 stream's tick went back) or the operator's `reapply_condition`, in a state where a condition is
 in force (`CONDITION_STATES`), the session pauses and re-applies the condition in the order the
-gateway accepts — clear the deadman stop, the study's steps (set_condition, MRAC settle/freeze,
+gateway accepts — clear a stop the server's absence latched (`deadman`, `server_lost`,
+`server_stalled`), the study's steps (set_condition, MRAC settle/freeze,
 zero), arm — and only then does `resume` succeed.
 """
 
@@ -85,6 +87,9 @@ ACTIONS_WHILE_PAUSED: frozenset[str] = frozenset({"resume", "note", "end_early",
 CONDITION_STATES: tuple[str, ...] = ("familiarization_setup", "familiarization", "applying_condition",
                                      "support_removal", "task_pause", "task_go")
 DEADMAN_STOP = "deadman"  # first word of the gateway's stop reason for a missing server heartbeat
+SERVER_STOPS = frozenset({DEADMAN_STOP, "server_lost", "server_stalled"})
+"""Stop reasons the gateway latches because of the server itself (silent, link closed, loop stalled):
+the only stops a (restarted) server clears by itself; any other waits for the operator."""
 
 TLX_QUESTIONS: dict[str, str] = {
     "mental": "How mentally demanding was the task?",
@@ -964,7 +969,7 @@ class Engine:
         if g.supervisor != "ESTOP":
             return "skip", ""
         reasons = [r for r in g.stop_reasons if r]
-        if reasons and all(r.split(":", 1)[0].strip() == DEADMAN_STOP for r in reasons):
+        if reasons and all(r.split(":", 1)[0].strip() in SERVER_STOPS for r in reasons):
             return "send", ""
         return "wait", (f"the robot is stopped ({'; '.join(reasons) or 'ESTOP'}): make it safe, then type "
                         "`gateway clear_estop`")
@@ -1124,7 +1129,7 @@ def _describe_change(c: Mapping[str, Any] | None) -> str:
     step = c["steps"][c["step"]]
     what = step.get("command") or f"wait {step['wait_s']:g} s"
     if step.get("only_after") == DEADMAN_STOP:
-        what = "clear the deadman stop"
+        what = "clear the stop the server's absence latched"
     head = f"applying {c['condition']} ({c['why']})"
     if c["recovery"]:
         head = f"re-applying {c['condition']} ({c['why']}) after {c['cause']}"

@@ -416,8 +416,9 @@ class Supervisor:
 
     def _move(self, event: Event, target: State, now_ns: int, reasons: tuple[str, ...]) -> Transition:
         t = Transition(now_ns, self.state, event, target, reasons)
-        if target is State.ESTOP:
-            self.latched = tuple(dict.fromkeys(self.latched + reasons))
+        if target is State.ESTOP:  # one latched reason per fault code: the first time it was seen
+            codes = {_code(r) for r in self.latched}
+            self.latched += tuple(dict.fromkeys(r for r in reasons if _code(r) not in codes))
         if self.state is State.ESTOP and target is not State.ESTOP:
             self.latched = ()
         if target is not self.state:
@@ -441,7 +442,8 @@ class Supervisor:
         if faults:
             target = TRANSITIONS[self.state][Event.FAULT]
             if target is not self.state or self.state is State.ESTOP:
-                new = tuple(str(f) for f in faults if str(f) not in self.latched)
+                latched = {_code(r) for r in self.latched}
+                new = tuple(str(f) for f in faults if f.code.value not in latched)  # a new kind of fault, not a new age
                 if target is not self.state or new:
                     transitions.append(self._move(Event.FAULT, target, now_ns, tuple(str(f) for f in faults)))
 
@@ -525,6 +527,11 @@ class Supervisor:
             reasons.append("armed: waiting for every axis to reach closed-loop control")
         reasons += [str(f) for f in faults]
         return tuple(dict.fromkeys(reasons))[:32]
+
+
+def _code(reason: str) -> str:
+    """A stop reason's stable first word (its FaultCode value)."""
+    return reason.split(":", 1)[0]
 
 
 def transition_table_markdown() -> str:

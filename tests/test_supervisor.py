@@ -343,3 +343,22 @@ def test_an_expired_watchdog_on_an_idle_axis_does_not_block_arming_but_stops_a_r
     run, t = running()
     d = run.step(move(0.1), healthy(t + MS, axes=expired), t + MS)
     assert d.state is State.ESTOP and d.faults[0].code is FaultCode.ODRIVE_ERROR
+
+
+def test_a_held_fault_latches_one_reason_per_code_not_one_per_tick():
+    """The deadman's detail (the silence's age) changes every tick: still one latched reason, no self-transitions."""
+    sup, t = running()
+    last_hb = t
+    transitions = []
+    for k in range(1, 200):  # one second of ticks with the server silent
+        now = t + k * 5 * MS
+        d = sup.step(move(0.0), healthy(now, server_heartbeat_ns=last_hb), now)
+        transitions += d.transitions
+    assert d.state is State.ESTOP
+    assert [(x.source, x.target) for x in transitions] == [(State.RUNNING, State.ESTOP)]
+    assert [r.split(":")[0] for r in sup.latched] == ["deadman"]
+    assert sum(r.startswith("deadman") for r in d.stop_reasons) <= 2  # the latched one and the live one
+    later = t + 205 * 5 * MS
+    d = sup.step(move(0.0), healthy(later, server_heartbeat_ns=last_hb, human_force_n=(500.0, 0.0, 0.0)), later)
+    assert [x.source for x in d.transitions] == [State.ESTOP]  # a new kind of fault is a transition of its own
+    assert [r.split(":")[0] for r in sup.latched] == ["deadman", "limit_force"]
