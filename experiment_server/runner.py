@@ -21,7 +21,15 @@ The recorder plugs in through `Recorder` (hooks with no-op defaults in `NullReco
 `on_message(link, direction, message, peer)` sees every message on every link ("stream" for
 what the server publishes to headsets, "headset" for requests and replies, "gateway" for both
 directions of the gateway link, "session" for session_event and operator_action), and the
-trial/set/session hooks see the committed records.
+trial/set/session hooks see the committed records. Hooks run on the loop, so a recorder only
+hands work over (experiment_server/recording/hooks.py passes it to a recorder process).
+
+The loop does only session work: the gateway link's socket I/O and the deadman heartbeat run
+on the link's own thread (gateway_link.py), which tells the gateway `loop_stalled` when this
+loop stops turning; recording runs in another process; the tables are exported when the
+loop is over (`close`). Every turn's duration is measured (`LoopHealth`): its summary goes to
+the recorder (manifest.json `server_loop`) and a turn over `SLOW_TURN_NS` is shown in the
+console, at most once every `LOOP_WARNING_EVERY_NS`.
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ import json
 import logging
 import math
 import time
+from array import array
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -57,7 +66,8 @@ __all__ = ["ALIGNMENT_FILE", "NullRecorder", "Recorder", "Runner", "RunnerView",
 log = logging.getLogger("comanip.runner")
 
 UI_TIMER_INTERVAL_NS = 100_000_000   # the headset's task timer and pause countdown, 10 Hz
-SLOW_TURN_NS = 100_000_000           # a loop turn this long delays the gateway's deadman heartbeat: say so
+SLOW_TURN_NS = 50_000_000            # a loop turn this long is slow work on the loop: counted and shown
+LOOP_WARNING_EVERY_NS = 10_000_000_000  # the console's slow-loop warning, at most once every 10 s
 TYPED_ACTIONS = ("tlx", "survey")     # answers typed at the console
 ALIGNMENT_FILE = "alignment.json"     # the accepted headset <- tracking fit, in the session folder
 
@@ -70,13 +80,17 @@ class Recorder(Protocol):
     """What the runner tells a recorder. Every hook is called after the commit it reports."""
 
     def on_session_open(self, session: OpenSession, resumed: bool) -> None: ...
-    def on_message(self, link: str, direction: str, message: Message, peer: str | None) -> None: ...
+    def on_message(self, link: str, direction: str, message: Message, peer: str | None, *,
+                   t_ns: int | None = None, data: bytes | None = None) -> None:
+        """`t_ns`: when it was sent or received (server clock; None = now); `data`: its bytes on the wire, if known."""
     def on_clock_offset(self, peer: str, offset_ns: int) -> None: ...
     def on_set_begin(self, record: SetBegin) -> None: ...
     def on_set_end(self, record: SetEnd) -> None: ...
     def on_trial_begin(self, record: TrialStart) -> None: ...
     def on_trial_end(self, record: TrialEnd) -> None: ...
     def on_session_end(self, status: str) -> None: ...
+    def on_loop_health(self, summary: Mapping[str, Any]) -> None:
+        """The session loop's turn times (`LoopHealth.summary`), when the runner closes."""
     def close(self) -> None: ...
 
 
@@ -86,7 +100,8 @@ class NullRecorder:
     def on_session_open(self, session: OpenSession, resumed: bool) -> None:
         pass
 
-    def on_message(self, link: str, direction: str, message: Message, peer: str | None) -> None:
+    def on_message(self, link: str, direction: str, message: Message, peer: str | None, *,
+                   t_ns: int | None = None, data: bytes | None = None) -> None:
         pass
 
     def on_clock_offset(self, peer: str, offset_ns: int) -> None:
@@ -107,8 +122,42 @@ class NullRecorder:
     def on_session_end(self, status: str) -> None:
         pass
 
+    def on_loop_health(self, summary: Mapping[str, Any]) -> None:
+        pass
+
     def close(self) -> None:
         pass
+
+
+class LoopHealth:
+    """The session loop's turn times: every turn kept (4 bytes each, ~3 MB an hour) for exact percentiles."""
+
+    def __init__(self, slow_ns: int = SLOW_TURN_NS) -> None:
+        self.slow_ns = slow_ns
+        self._turns_ms = array("f")
+        self.over = 0
+        self.max_ns = 0
+
+    def add(self, turn_ns: int) -> None:
+        self._turns_ms.append(turn_ns / 1e6)
+        if turn_ns > self.slow_ns:
+            self.over += 1
+        if turn_ns > self.max_ns:
+            self.max_ns = turn_ns
+
+    @property
+    def turns(self) -> int:
+        return len(self._turns_ms)
+
+    def summary(self) -> dict[str, Any]:
+        """manifest.json `server_loop`: p50, p99 (nearest rank), max (ms) and the turns over 50 ms."""
+        ordered = sorted(self._turns_ms)
+        n = len(ordered)
+
+        def rank(q: float) -> float | None:
+            return None if n == 0 else round(float(ordered[max(0, math.ceil(q * n) - 1)]), 3)
+        return {"turn_ms_p50": rank(0.50), "turn_ms_p99": rank(0.99), "turn_ms_max": round(self.max_ns / 1e6, 3),
+                "turns_over_50ms": self.over, "turns": n}
 
 
 @dataclass(frozen=True)
@@ -139,6 +188,7 @@ class RunnerView:
     applying: str = ""  # the condition being applied (or re-applied after a restart) and its step
     gateway_answer: tuple[int, Mapping[str, Any] | None] = (0, None)  # (count, latest) answer to an operator command
     alignment: str = ""  # frame alignment: "" none yet, else how the last one went
+    loop_warning: str = ""  # the latest slow-loop warning; changes at most once every 10 s
 
 
 class Runner:
@@ -153,6 +203,8 @@ class Runner:
         self.gateway = gateway
         self.recorder: Recorder = recorder if recorder is not None else NullRecorder()
         self._clock_ns = clock_ns
+        wall_s = getattr(clock_ns, "wall_s", None)  # a protocols.timebase.Timebase: socket waits are wall time
+        self._wall_s: Callable[[float], float] = wall_s if callable(wall_s) else (lambda s: s)
         self._utc = utc
         self.engine = session.engine()
         self.study = session.study
@@ -165,7 +217,12 @@ class Runner:
         self._next_ui_ns = 0
         self.headset.set_session_id(session.session_id)
         self.finished = False
-        self.slow_turns = 0
+        self.loop = LoopHealth()
+        self._turn_start_ns: int | None = None
+        self._turn_idle_ns = 0
+        self._loop_warning = ""
+        self._warned_ns: int | None = None
+        self._slow_since_warning = 0
         self.alignment_limits = alignment_limits or AlignmentLimits()
         self._alignment = self._stored_alignment()
         # Compile every validator now: compiling one on its first use mid-session takes long enough
@@ -191,29 +248,52 @@ class Runner:
         return step
 
     def close(self) -> None:
-        """Write the session's tables, say goodbye to the gateway, close the links and the recorder."""
+        """Say goodbye to the gateway and close the links (the loop is over), then write the session's
+        tables and close the recorder with the loop's health."""
         try:
-            export_tables(self.db, self.session.folder / "tables", [self.session.session_id])
-        finally:
             self.gateway.close("experiment server stopped")
             self.headset.close()
+            export_tables(self.db, self.session.folder / "tables", [self.session.session_id])
+        finally:
+            try:
+                self.recorder.on_loop_health(self.loop.summary())
+            except Exception as exc:  # noqa: BLE001 - a recording fault must never stop a session
+                log.warning("recorder failed on the loop health: %s", exc)
             self.recorder.close()
 
     # -- the loop ----------------------------------------------------------------------------
 
     def step(self, timeout_ms: int = 5) -> None:
-        """One turn: links, health, completion, timers, headset UI. Waits at most `timeout_ms`."""
+        """One turn: links, health, completion, timers, headset UI. Waits at most `timeout_ms` for the headset.
+
+        A turn lasts from one `step` to the next (what the caller does in between, e.g. operator
+        actions, is part of it), less the time spent waiting idle for the headset link.
+        """
         start = self._clock_ns()
-        wait_ms = max(0, min(timeout_ms, (self.gateway.next_due_ns() - start) // 1_000_000))
-        self._turn(int(wait_ms))
-        took = self._clock_ns() - start - wait_ms * 1_000_000
-        if took > SLOW_TURN_NS:
-            self.slow_turns += 1
-            log.warning("the server loop took %.0f ms in one turn: the gateway's deadman may stop the robot "
-                        "(slow disk or a busy PC?)", took / 1e6)
+        if self._turn_start_ns is not None:
+            self._turned(start - self._turn_start_ns - self._turn_idle_ns, start)
+        self._turn_start_ns = start
+        self._turn(max(0, int(timeout_ms)))
+
+    def _turned(self, took_ns: int, now: int) -> None:
+        self.loop.add(took_ns)
+        if took_ns <= SLOW_TURN_NS:
+            return
+        self._slow_since_warning += 1
+        if self._warned_ns is not None and now - self._warned_ns < LOOP_WARNING_EVERY_NS:
+            return
+        since = "" if self._warned_ns is None else f" ({self._slow_since_warning} over 50 ms since the last warning)"
+        self._loop_warning = (f"slow server loop: a turn took {took_ns / 1e6:.0f} ms{since}; "
+                              f"{self.loop.over} of {self.loop.turns} turns so far. The robot stops only if the "
+                              f"loop stops for {self.gateway.loop_stall_ns / 1e9:.1f} s (slow disk or a busy PC?)")
+        self._warned_ns = now
+        self._slow_since_warning = 0
 
     def _turn(self, wait_ms: int) -> None:
-        for ev in self.headset.poll(wait_ms):
+        t0 = self._clock_ns()
+        headset_events = self.headset.poll(max(1, round(self._wall_s(wait_ms / 1000) * 1000)) if wait_ms else 0)
+        self._turn_idle_ns = min(wait_ms * 1_000_000, self._clock_ns() - t0)
+        for ev in headset_events:
             self._on_headset(ev)
         for gev in self.gateway.poll(0):
             self._on_gateway(gev)
@@ -265,7 +345,7 @@ class Runner:
             headsets=tuple(c.client_id for c in self.headset.clients() if c.live), gateway=self.gateway.health(),
             prompt=e.current_prompt(), ended=e.ended, ended_status=snap["ended_status"],
             refusal=e.change_refusal, applying=e.describe_change(), gateway_answer=e.operator_answer,
-            alignment=self._alignment)
+            alignment=self._alignment, loop_warning=self._loop_warning)
 
     # -- commit, then act --------------------------------------------------------------------
 
@@ -488,11 +568,12 @@ def headset_tap(recorder: Recorder) -> Callable[[str, str, Message], None]:
     return tap
 
 
-def gateway_tap(recorder: Recorder) -> Callable[[str, Message], None]:
-    """GatewayLink's tap -> `Recorder.on_message("gateway", ...)`."""
-    def tap(direction: str, message: Message) -> None:
+def gateway_tap(recorder: Recorder) -> Callable[[str, Message, int, bytes], None]:
+    """GatewayLink's tap -> `Recorder.on_message("gateway", ...)`, with the time the message crossed the
+    link's socket (its I/O thread saw it then; the loop passes it on later) and its wire bytes."""
+    def tap(direction: str, message: Message, t_ns: int, data: bytes) -> None:
         try:
-            recorder.on_message("gateway", direction, message, "gateway")
+            recorder.on_message("gateway", direction, message, "gateway", t_ns=t_ns, data=data)
         except Exception as exc:  # noqa: BLE001 - a recording fault must never stop a session
             log.warning("recorder failed on %s: %s", message.type, exc)
     return tap

@@ -1,13 +1,16 @@
 """A recorded session killed with SIGKILL and resumed is still one valid MCAP and one valid .rrd.
 
 Uses the experiment-server integration harness (simulated gateway and headset on loopback,
-`comanip serve` as a subprocess). Nothing recorded before the kill's last flush is lost.
+`comanip serve` as a subprocess, its recorder process). A killed server loses nothing it handed
+to the recorder (the recorder closes the file); a killed recorder loses only its open chunk.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -31,7 +34,30 @@ def task_goals(mcap: Path) -> list[tuple[int, int, int]]:
                 if (p := json.loads(msg.data)["payload"])["goal"] is not None]
 
 
-def test_killed_then_resumed_session_keeps_one_recording(tmp_path, peers):  # noqa: F811
+def recorder_pid(server: subprocess.Popen) -> int:
+    """The server's recorder process (its only child running experiment_server.recording.worker)."""
+    children = Path(f"/proc/{server.pid}/task/{server.pid}/children").read_text().split()
+    for pid in map(int, children):
+        if b"experiment_server.recording.worker" in Path(f"/proc/{pid}/cmdline").read_bytes():
+            return pid
+    raise AssertionError(f"no recorder process among {children}")
+
+
+def wait_gone(pid: int) -> None:
+    """Wait for a process that is not our child to end (a zombie counts as ended)."""
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1].startswith("Z"):
+                return
+        except (FileNotFoundError, ProcessLookupError):
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"process {pid} did not end")
+
+
+def run_then_kill(tmp_path: Path, peers, *, kill_recorder: bool):  # type: ignore[no-untyped-def]
+    """Serve a recorded session, SIGKILL the server (and its recorder) after 20 tasks, resume to the end."""
     data = tmp_path / "data"
     pid, sid = new_session(data)
     p = peers(ScriptedPolicy(seed=3, answer_delay_s=0.05))
@@ -42,30 +68,57 @@ def test_killed_then_resumed_session_keeps_one_recording(tmp_path, peers):  # no
 
     proc = start_server(data, sid, script, p, log)
     wait_for(data, proc, lambda: session_state(data, sid)[2] >= 20, "20 completed tasks")
-    time.sleep(2.5)  # the recorder's once-a-second flush closes a chunk holding those 20 goals
+    if kill_recorder:
+        time.sleep(2.5)  # at least one of the recorder's once-a-second flushes closes a chunk with those goals
     assert proc.poll() is None, "the session ended before the kill"
+    recorder = recorder_pid(proc)
+    if kill_recorder:
+        os.kill(recorder, signal.SIGKILL)  # both die at once, as on a power cut
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
-    assert rerun_cli("mcap", "check", str(folder / "session.mcap")).returncode != 0  # killed: no footer
+    wait_gone(recorder)
+    killed_check = rerun_cli("mcap", "check", str(folder / "session.mcap")).returncode
 
     proc = start_server(data, sid, script, p, log)
     finish(proc, log)
+    return data, sid, folder, killed_check, log
 
+
+def check_one_recording(data: Path, sid: str, folder: Path) -> None:
+    """One valid MCAP and .rrd; nothing of the first run is missing but what came after its last record."""
     mcap = folder / "session.mcap"
     assert rerun_cli("mcap", "check", str(mcap)).returncode == 0
     assert rerun_cli("rrd", "verify", str(folder / "session.rrd")).returncode == 0
-    assert list((folder / "parts").glob("session.part1.mcap")), "the killed run's recording was salvaged"
+    assert list((folder / "parts").glob("session.part1.mcap")), "the first run's recording is kept as a part"
     goals = task_goals(mcap)
     first_run_goals = task_goals(folder / "parts" / "session.part1.mcap")
     assert len(first_run_goals) >= 20
-    assert set(first_run_goals) <= set(goals)          # nothing salvaged was dropped by the merge
-    # Every task of the plan has its goal in the one file, except a goal published after the killed
-    # run's last flush (the at-most-a-second a crash may cost).
-    flushed_until = last_log_time(folder / "parts" / "session.part1.mcap")
+    assert set(first_run_goals) <= set(goals)          # nothing of the first run was dropped by the merge
+    # Every task of the plan has its goal in the one file, except a goal published after the first
+    # run's last recorded message (what a crash may cost: the open chunk, or nothing).
+    recorded_until = last_log_time(folder / "parts" / "session.part1.mcap")
     go = {(s, t): g for s, t, g in db_rows(data, "SELECT set_index, task_index, MIN(go_ns) FROM trials "
                                                  "WHERE session_id = ? GROUP BY set_index, task_index", sid)}
     assert len(go) == 16 * 8
     missing = set(go) - {(s, t) for s, t, _ in goals}
-    assert all(go[k] >= flushed_until - 50_000_000 for k in missing), (missing, flushed_until)
+    assert all(go[k] >= recorded_until - 50_000_000 for k in missing), (missing, recorded_until)
     manifest = json.loads((folder / "manifest.json").read_text())
     assert manifest["session_id"] == sid and manifest["resumed"] is True
+    assert manifest["recording"]["lost"] == 0
+    assert manifest["recording"]["messages_recorded"] == manifest["recording"]["messages_handed_off"]
+    assert set(manifest["server_loop"]) >= {"turn_ms_p50", "turn_ms_p99", "turn_ms_max", "turns_over_50ms"}
+
+
+def test_a_killed_server_leaves_a_closed_recording_and_resumes_into_one(tmp_path, peers):  # noqa: F811
+    data, sid, folder, killed_check, log = run_then_kill(tmp_path, peers, kill_recorder=False)
+    assert killed_check == 0  # the recorder saw the server die, took what was handed over, closed the file
+    check_one_recording(data, sid, folder)
+    assert "resumed session: kept" in log.read_text()
+    assert not list((folder / "parts").glob("*.killed.mcap"))  # nothing needed salvaging
+
+
+def test_a_killed_server_and_recorder_are_salvaged_and_resume_into_one(tmp_path, peers):  # noqa: F811
+    data, sid, folder, killed_check, log = run_then_kill(tmp_path, peers, kill_recorder=True)
+    assert killed_check != 0  # the writer itself was killed: no footer
+    check_one_recording(data, sid, folder)
+    assert (folder / "parts" / "session.part1.killed.mcap").exists()  # the original is kept beside its salvage

@@ -1,117 +1,272 @@
-"""The runner's `Recorder` hooks backed by `SessionRecorder`: what lands in a session folder.
+"""The runner's `Recorder` hooks, backed by a recorder process: what lands in a session folder.
 
 A session folder gets `session.mcap`, `session.rrd` and `manifest.json` beside the server's
-`plan.json` and tables. A resumed session cannot append to an MCAP file, so the crashed run's
-file is first salvaged into `parts/` and a new `session.mcap` is started; when the session is
-closed, the parts and the new file are merged (in log-time order) back into one `session.mcap`
-and the .rrd is rebuilt from it, so a session is always one MCAP file and one recording.
+`plan.json` and tables. The writing (MCAP chunks, zstd, rerun, the manifest) happens in a
+separate process (`worker.py`), so it never holds up the session loop nor competes with it for
+the interpreter. The hooks only hand messages over: each becomes one frame (its envelope's
+bytes as they crossed the wire, with the topic and times) on a ZeroMQ PUSH socket over
+`ipc://`, bounded by `capacity` messages on each side.
+
+Back-pressure, never a silent drop: when the hand-off is full (the recorder is behind), the
+hook waits for room, counts it (`backpressure_waits`, `backpressure_wait_s`) and says so in the
+log at most once every 10 s; the counts go into manifest.json (`recording`). Only a recorder
+process that has died loses messages, and those are counted as `lost` and reported too.
+
+Crash safety: the recorder closes an MCAP chunk at least once a second; if the server is killed
+(even SIGKILL), the recorder sees its stdin close, takes everything already handed over and
+closes the files properly. A resumed session's earlier files become parts that are merged back
+into one `session.mcap` when the session closes (worker.py).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import IO, Any
 
-from experiment_server.recording.manifest import build_manifest, write_manifest
-from experiment_server.recording.recorder import MCAP_NAME, RRD_NAME, SessionRecorder
-from experiment_server.recording.recover import recover
+import zmq
+
+from experiment_server.recording.topics import topic_for
+from experiment_server.recording.worker import encode_control, encode_frame
 from experiment_server.runner import NullRecorder
 from experiment_server.sessions import OpenSession
-from protocols.codec import Message
+from protocols.codec import Message, encode_message
 
 log = logging.getLogger("comanip.recorder")
 
 PARTS = "parts"
+HANDOFF_CAPACITY = 20_000
+"""Messages the hand-off holds on each side (the server's and the recorder's): about 50 s of a
+session at its ~410 recorded messages a second, before the loop has to wait for the recorder."""
+WARN_EVERY_S = 10.0
+READY_TIMEOUT_S = 120.0   # the recorder imports rerun and opens its files; a loaded PC is slow
+CLOSE_TIMEOUT_S = 900.0   # closing a resumed session merges its parts and rebuilds the .rrd
+
+
+class RecorderError(OSError):
+    """The recorder process could not be started (the session is not run without its recording)."""
 
 
 class FolderRecorder(NullRecorder):
-    """Records one session into its folder from the moment it is made (before the links open, so
-    no early message is missed); `study_path`, `hosts` and `manifest_extra` go into the manifest."""
+    """Records one session into its folder through a recorder process, started (and its MCAP open)
+    before this returns: before the links open, so no early message is missed. `study_path`,
+    `hosts` and `manifest_extra` go into the manifest."""
 
     def __init__(self, session: OpenSession, *, study_path: Path, hosts: dict[str, str] | None = None,
-                 live: bool = False, rerun_rate_hz: float = 50.0,
-                 manifest_extra: dict[str, object] | None = None) -> None:
+                 live: bool = False, rerun_rate_hz: float = 50.0, manifest_extra: dict[str, object] | None = None,
+                 clock_ns: Callable[[], int] = time.monotonic_ns, capacity: int = HANDOFF_CAPACITY,
+                 flush_interval_s: float = 1.0, ready_timeout_s: float = READY_TIMEOUT_S) -> None:
         self.session = session
-        self.study_path = Path(study_path)
-        self.hosts = hosts or {"experiment_server": socket.gethostname()}
-        self.rerun_rate_hz = rerun_rate_hz
-        self.manifest_extra = dict(manifest_extra or {})
+        self._clock_ns = clock_ns
+        self.capacity = capacity
         self.clock_offsets: dict[str, dict[str, int]] = {}
-        self._status: str | None = None
-        folder = session.folder
-        if (folder / MCAP_NAME).exists():
-            self._salvage_previous_run(folder)
-        self._had_parts = (folder / PARTS).is_dir() and any((folder / PARTS).glob("session.part*[0-9].mcap"))
-        self.recorder: SessionRecorder | None = SessionRecorder(
-            folder, session_id=session.session_id, live=live, rerun_rate_hz=rerun_rate_hz)
-        self._resumed = self._had_parts
-        self._write_manifest()
-        plan = folder / "plan.json"
-        if plan.exists():
-            self.recorder.attach("plan.json", "application/json", plan.read_bytes())
-        self.recorder.attach(self.study_path.name, "application/yaml", self.study_path.read_bytes())
+        self._offsets: dict[str, int] = {}
+        self.handed_off = 0
+        self.backpressure_waits = 0
+        self.backpressure_wait_s = 0.0
+        self.lost = 0
+        self.flushed = 0          # messages in the MCAP at the recorder's last flush
+        self.closed_stats: dict[str, Any] | None = None
+        self._warned_at = -WARN_EVERY_S
+        self._sync_token = 0
+        self._synced = 0
+        self._synced_messages = 0
+        self._study_path = Path(study_path).resolve()
+        self._cv = threading.Condition()
+        self._ready: dict[str, Any] | None = None
+        self._gone = False
+        self._closed = False
+        resumed = session.row.steps > 0
+        self.endpoint = f"ipc://@comanip-recorder-{os.getpid()}-{id(self):x}-{time.monotonic_ns()}"
+        start_ns = clock_ns()
+        config = {
+            "folder": str(session.folder), "session_id": session.session_id,
+            "participant_id": session.participant_id, "endpoint": self.endpoint, "resumed": resumed,
+            "study_path": str(self._study_path),
+            "hosts": hosts or {"experiment_server": socket.gethostname()},
+            "seeds": {"study_seed": session.study.seed, "plan_seed": getattr(session.row, "plan_seed", None)},
+            "manifest": dict(manifest_extra or {}), "live": live, "rerun_rate_hz": rerun_rate_hz,
+            "flush_interval_s": flush_interval_s, "capacity": capacity,
+            "session_start_ns": start_ns, "wall_minus_mono_ns": time.time_ns() - start_ns,
+        }
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "TELEMETRY_ENABLED": os.environ.get("TELEMETRY_ENABLED", "false")}
+        self._proc = subprocess.Popen([sys.executable, "-m", "experiment_server.recording.worker"],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        assert self._proc.stdin is not None and self._proc.stdout is not None
+        self._stdin: IO[bytes] = self._proc.stdin
+        self._stdin.write(json.dumps(config).encode() + b"\n")
+        self._stdin.flush()  # and kept open: its end-of-file tells the recorder the server is gone
+        self._reader = threading.Thread(target=self._read_reports, args=(self._proc.stdout,),
+                                        name="recorder-reports", daemon=True)
+        self._reader.start()
+        with self._cv:
+            if not self._cv.wait_for(lambda: self._ready is not None or self._gone, timeout=ready_timeout_s):
+                self._proc.kill()
+        if self._ready is None:
+            self._proc.wait()
+            raise RecorderError(f"the recorder process did not start (exit status {self._proc.returncode}); "
+                                "see the lines above")
+        self.pid = int(self._ready["pid"])
+        self._ctx = zmq.Context()
+        self._push = self._ctx.socket(zmq.PUSH)
+        self._push.setsockopt(zmq.SNDHWM, capacity)
+        self._push.setsockopt(zmq.LINGER, 0)
+        self._push.connect(self.endpoint)
 
     # --- hooks ---------------------------------------------------------------------------------
 
     def on_session_open(self, session: OpenSession, resumed: bool) -> None:
-        self._resumed = resumed
-        self._write_manifest()
+        self._send(encode_control("manifest", fields={"resumed": resumed}))
 
-    def on_message(self, link: str, direction: str, message: Message, peer: str | None) -> None:
-        if self.recorder is not None:
-            self.recorder.record(link, message, direction=direction, peer=peer)  # type: ignore[arg-type]
+    def on_message(self, link: str, direction: str, message: Message, peer: str | None, *,
+                   t_ns: int | None = None, data: bytes | None = None) -> None:
+        log_time = self._clock_ns() if t_ns is None else t_ns
+        offset = self._offsets.get(peer or "", 0) if direction == "in" else 0
+        topic = topic_for(link, message.type, direction, peer)  # type: ignore[arg-type]
+        self._send(encode_frame(message.type, topic, encode_message(message) if data is None else data,
+                                log_time, message.stamp_ns - offset))
 
     def on_clock_offset(self, peer: str, offset_ns: int) -> None:
-        if self.recorder is not None:
-            self.recorder.set_peer_offset(peer, offset_ns)
+        self._offsets[peer] = offset_ns
         self.clock_offsets[peer] = {"offset_ns": int(offset_ns)}
 
     def on_session_end(self, status: str) -> None:
-        self._status = status
-        self._write_manifest()
+        self._send(encode_control("manifest", fields={"status": status}, clock_offsets=self.clock_offsets))
+
+    def on_loop_health(self, summary: Mapping[str, Any]) -> None:
+        self._send(encode_control("manifest", fields={"server_loop": dict(summary)}))
+
+    def stats(self) -> dict[str, Any]:
+        """manifest.json `recording`: what the hand-off did."""
+        return {"messages_handed_off": self.handed_off, "backpressure_waits": self.backpressure_waits,
+                "backpressure_wait_s": round(self.backpressure_wait_s, 3), "lost": self.lost,
+                "handoff_capacity": self.capacity}
+
+    def sync(self, timeout_s: float = 60.0) -> int | None:
+        """Wait until the recorder has recorded everything handed over so far; its message count (None if not)."""
+        self._sync_token += 1
+        token = self._sync_token
+        self._send(encode_control("sync", token=token))
+        with self._cv:
+            if not self._cv.wait_for(lambda: self._synced >= token or self._gone, timeout=timeout_s):
+                return None
+            return self._synced_messages if self._synced >= token else None
 
     def close(self) -> None:
-        if self.recorder is None:
+        """Hand over the last counts, let the recorder drain, close, merge the parts; wait for it."""
+        if self._closed:
             return
-        self.recorder.close()
-        self.recorder = None
-        if self._had_parts:
-            self._merge_parts(self.session.folder)
-        self._write_manifest()
+        self._closed = True
+        self._send(encode_control("close", fields={"recording": self.stats()}, clock_offsets=self.clock_offsets))
+        try:
+            code = self._proc.wait(timeout=CLOSE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            log.error("the recorder did not finish within %.0f s; stopping it (its MCAP is salvaged on the next "
+                      "run, or with `comanip recover`)", CLOSE_TIMEOUT_S)
+            self._proc.kill()
+            code = self._proc.wait()
+        self._push.close(0)
+        self._ctx.term()
+        self._stdin.close()
+        self._reader.join(timeout=5)
+        if code != 0 or self.closed_stats is None:
+            log.error("the recorder process ended with status %s; %s", code,
+                      f"{self.lost} messages were not recorded" if self.lost else "see the lines above")
+            self._write_fallback_manifest(code)
+        elif self.lost or self.backpressure_waits:
+            log.warning("recording: %d messages, %d waits for the recorder (%.1f s in all), %d lost",
+                        self.handed_off, self.backpressure_waits, self.backpressure_wait_s, self.lost)
 
-    # --- files ---------------------------------------------------------------------------------
+    # --- the hand-off --------------------------------------------------------------------------
 
-    def _salvage_previous_run(self, folder: Path) -> None:
-        parts = folder / PARTS
-        parts.mkdir(exist_ok=True)
-        n = len(list(parts.glob("session.part*[0-9].mcap"))) + 1
-        report = recover(folder / MCAP_NAME, parts / f"session.part{n}.mcap")
-        log.warning("resumed session: kept %d messages of the previous run in %s/session.part%d.mcap (%s)",
-                    report.messages, PARTS, n, report.stopped_at)
-        os.replace(folder / MCAP_NAME, parts / f"session.part{n}.killed.mcap")
-        if (folder / RRD_NAME).exists():
-            os.replace(folder / RRD_NAME, parts / f"session.part{n}.rrd")
+    def _send(self, frame: bytes) -> None:
+        if self._closed and not frame.startswith(b"C"):
+            return
+        try:
+            self._push.send(frame, flags=zmq.NOBLOCK, copy=True)
+            self.handed_off += frame[:1] == b"M"
+            return
+        except zmq.Again:
+            pass
+        if self._gone or self._proc.poll() is not None:
+            self._lose(frame)
+            return
+        # Back-pressure: the recorder is behind by `capacity` messages. Wait for room (never drop).
+        self.backpressure_waits += 1
+        t0 = time.monotonic()
+        try:
+            while True:
+                if self._push.poll(100, zmq.POLLOUT):
+                    try:
+                        self._push.send(frame, flags=zmq.NOBLOCK, copy=True)
+                        self.handed_off += frame[:1] == b"M"
+                        return
+                    except zmq.Again:
+                        continue
+                if self._gone or self._proc.poll() is not None:
+                    self._lose(frame)
+                    return
+        finally:
+            waited = time.monotonic() - t0
+            self.backpressure_wait_s += waited
+            self._warn(f"the recorder is behind: the session loop waited {waited * 1000:.0f} ms for it "
+                       f"({self.backpressure_waits} waits, {self.backpressure_wait_s:.1f} s in all; nothing is dropped)")
 
-    def _merge_parts(self, folder: Path) -> None:
-        from experiment_server.recording.merge import merge_mcaps
-        from experiment_server.recording.replay import mcap_to_rrd
+    def _lose(self, frame: bytes) -> None:
+        if frame[:1] == b"M":
+            self.lost += 1
+        self._warn(f"the recorder process has stopped (status {self._proc.poll()}): {self.lost} messages not "
+                   "recorded so far; the session goes on. Its MCAP is salvaged when the session is resumed, or "
+                   "with `comanip recover`")
 
-        parts = (folder / PARTS).glob("session.part*[0-9].mcap")
-        sources = sorted(parts, key=lambda p: int(p.stem.removeprefix("session.part"))) + [folder / MCAP_NAME]
-        merged = folder / "session.merged.mcap"
-        merge_mcaps(sources, merged)
-        os.replace(folder / MCAP_NAME, folder / PARTS / "session.last.mcap")
-        os.replace(merged, folder / MCAP_NAME)
-        mcap_to_rrd(folder / MCAP_NAME, folder / RRD_NAME, rate_hz=self.rerun_rate_hz)
+    def _warn(self, text: str) -> None:
+        now = time.monotonic()
+        if now - self._warned_at >= WARN_EVERY_S:
+            self._warned_at = now
+            log.warning("recording: %s", text)
 
-    def _write_manifest(self) -> None:
+    def _read_reports(self, stdout: IO[bytes]) -> None:
+        for line in stdout:
+            try:
+                report = json.loads(line)
+            except ValueError:
+                continue
+            with self._cv:
+                if "ready" in report:
+                    self._ready = report
+                elif "flushed" in report:
+                    self.flushed = int(report["flushed"])
+                elif "synced" in report:
+                    self._synced, self._synced_messages = int(report["synced"]), int(report["messages"])
+                elif "closed" in report:
+                    self.closed_stats = report["closed"]
+                self._cv.notify_all()
+        with self._cv:
+            self._gone = True
+            self._cv.notify_all()
+
+    def _write_fallback_manifest(self, code: int | None) -> None:
+        """The recorder died before writing its last manifest: write what the server knows."""
+        from experiment_server.recording.manifest import build_manifest, write_manifest
+        from experiment_server.recording.recorder import MCAP_NAME, RRD_NAME
+
         s = self.session
-        seeds = {"study_seed": s.study.seed, "plan_seed": getattr(s.row, "plan_seed", None)}
-        extra: dict[str, object] = {"files": {"mcap": MCAP_NAME, "rrd": RRD_NAME, "plan": "plan.json"},
-                                    "resumed": self._resumed, "status": self._status, **self.manifest_extra}
-        manifest = build_manifest(session_id=s.session_id, participant_id=s.participant_id,
-                                  study_path=self.study_path, seeds=seeds, hosts=self.hosts,
-                                  clock_offsets=self.clock_offsets, extra=extra)
-        write_manifest(s.folder, manifest)
+        try:
+            manifest = build_manifest(
+                session_id=s.session_id, participant_id=s.participant_id, study_path=self._study_path,
+                seeds={"study_seed": s.study.seed, "plan_seed": getattr(s.row, "plan_seed", None)},
+                hosts={"experiment_server": socket.gethostname()}, clock_offsets=self.clock_offsets,
+                extra={"files": {"mcap": MCAP_NAME, "rrd": RRD_NAME, "plan": "plan.json"},
+                       "recording": {**self.stats(), "messages_flushed_before_stop": self.flushed,
+                                     "recorder_exit_status": code}})
+            write_manifest(s.folder, manifest)
+        except OSError as exc:
+            log.error("could not write manifest.json: %s", exc)

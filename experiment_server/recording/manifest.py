@@ -39,7 +39,8 @@ def file_sha256(path: Path) -> str:
 
 def build_manifest(*, session_id: str, participant_id: str, study_path: Path, seeds: dict[str, Any],
                    hosts: dict[str, str], clock_offsets: dict[str, dict[str, int]] | None = None,
-                   extra: dict[str, Any] | None = None) -> dict[str, Any]:
+                   extra: dict[str, Any] | None = None, commit: str | None = None) -> dict[str, Any]:
+    """The manifest; `commit` is the software's git commit if already known (else git is asked)."""
     try:
         version = metadata.version("comanip")
     except metadata.PackageNotFoundError:
@@ -49,7 +50,7 @@ def build_manifest(*, session_id: str, participant_id: str, study_path: Path, se
         "format": "comanip-session/1",
         "session_id": session_id,
         "participant_id": participant_id,
-        "software": {"name": "comanip", "version": version, "commit": _git_commit(repo),
+        "software": {"name": "comanip", "version": version, "commit": commit or _git_commit(repo),
                      "python": sys.version.split()[0], "platform": platform.platform()},
         "study": {"file": Path(study_path).name, "sha256": file_sha256(study_path)},
         "seeds": seeds,

@@ -1,9 +1,10 @@
 """MCAP file of one session: zstd chunks, the protocol's JSON Schemas as channel schemas.
 
-A writer killed mid-session loses only the open chunk, so the sink closes a chunk
-(`Writer.flush`) at least every `flush_interval_s` from a timer thread; `recover.py`
-salvages everything up to the last flush. All writes go through one lock because
-the timer and the recording thread share the writer.
+A writer killed mid-session loses only the open chunk, so the chunk is closed
+(`Writer.flush`) at least every `flush_interval_s`: from a timer thread, or, with
+`flush_interval_s=None`, by the owner calling `flush()` (the recorder process does, from its
+own loop); `recover.py` salvages everything up to the last flush. All writes go through one
+lock because the timer and the recording thread share the writer.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def _foxglove_schema(name: str) -> bytes:
 class McapSink:
     """Append-only MCAP writer with one channel per topic, created on first use."""
 
-    def __init__(self, path: Path, *, flush_interval_s: float = 1.0, chunk_size: int = 1 << 20,
+    def __init__(self, path: Path, *, flush_interval_s: float | None = 1.0, chunk_size: int = 1 << 20,
                  metadata: dict[str, str] | None = None) -> None:
         self.path = Path(path)
         self._file: BinaryIO = open(self.path, "wb")
@@ -44,9 +45,9 @@ class McapSink:
         self._closed = False
         self.messages = 0
         self._stop = threading.Event()
-        self._flusher = threading.Thread(target=self._flush_loop, args=(flush_interval_s,),
-                                         name="mcap-flush", daemon=True)
-        self._flusher.start()
+        if flush_interval_s is not None:
+            threading.Thread(target=self._flush_loop, args=(flush_interval_s,), name="mcap-flush",
+                             daemon=True).start()
 
     def _schema_id(self, schema_name: str) -> int:
         sid = self._schemas.get(schema_name)

@@ -3,6 +3,12 @@
 Live recording and replay both feed recorded messages through `RerunView.on_message`,
 so the .rrd rebuilt from the MCAP has the same entities as the live one. The 3D
 scene and plots are decimated to `rate_hz` (the MCAP keeps the full rate).
+
+The gateway's states (poses and plots, almost all of a session's data) are not logged one
+`rr.log` per entity and state: they are collected and sent as columns (`rr.send_columns`, one
+call per entity for `BATCH_ROWS` states), which costs a fraction of the row-by-row API. Call
+`flush()` to send what is collected (the recorder does every second and at the end).
+Appearance that never changes (colours, radii, labels) is logged once, static.
 """
 
 from __future__ import annotations
@@ -20,6 +26,9 @@ APP_ID = "comanip"
 CMO_SIZE = (1.37, 0.55, 0.03)   # the paper's CMO, metres
 BASE_SIZE = (0.9, 0.7, 0.35)    # chosen: the paper gives no base footprint
 ARM_MOUNT_Z = 0.35              # chosen: top of the base, where the arm is mounted
+BATCH_ROWS = 25                 # gateway states per send_columns call (0.5 s at 50 Hz)
+PATH_SAMPLE_NS = 50_000_000     # the CMO path gets a point every 50 ms ...
+PATH_LOG_NS = 250_000_000       # ... and is re-logged (the whole strip) every 250 ms
 
 
 def blueprint() -> rrb.Blueprint:
@@ -65,8 +74,12 @@ def _pos(p: dict[str, Any]) -> list[float]:
 
 
 def _quat(p: dict[str, Any]) -> rr.Quaternion:
+    return rr.Quaternion(xyzw=_quat_xyzw(p))
+
+
+def _quat_xyzw(p: dict[str, Any]) -> list[float]:
     o = p["pose"]["orientation"]
-    return rr.Quaternion(xyzw=[o["x"], o["y"], o["z"], o["w"]])
+    return [o["x"], o["y"], o["z"], o["w"]]
 
 
 class RerunView:
@@ -81,6 +94,9 @@ class RerunView:
         self._last_state_ns = -(1 << 62)
         self._path: list[list[float]] = []
         self._last_path_ns = -(1 << 62)
+        self._path_logged_ns = -(1 << 62)
+        self._times: list[int] = []
+        self._columns: dict[str, list[Any]] = {}
         self._static()
 
     def _static(self) -> None:
@@ -90,6 +106,9 @@ class RerunView:
         log("/world/goal/body", rr.Boxes3D(sizes=[CMO_SIZE], colors=[(255, 170, 0)], labels=["goal"]), static=True)
         log("/world/base/body", rr.Boxes3D(sizes=[BASE_SIZE], centers=[(0, 0, BASE_SIZE[2] / 2)],
                                            colors=[(120, 120, 120)], labels=["base"]), static=True)
+        log("/world/ee", rr.Points3D.from_fields(radii=[0.03], colors=[(255, 60, 60)], labels=["end effector"]),
+            static=True)
+        log("/world/arm", rr.LineStrips3D.from_fields(radii=[0.02], colors=[(200, 80, 80)]), static=True)
         log("/plots/base_velocity", rr.SeriesLines(names=["cmd vx", "cmd vy", "measured vx", "measured vy"]), static=True)
         log("/plots/arm_displacement", rr.SeriesLines(names=["Δp x", "Δp y", "Δp z"]), static=True)
         log("/plots/forces", rr.SeriesLines(names=["Fx", "Fy", "Fz"]), static=True)
@@ -107,36 +126,88 @@ class RerunView:
             if log_time_ns - self._last_state_ns < self.min_interval_ns:
                 return
             self._last_state_ns = log_time_ns
-        self._time(log_time_ns)
+        else:
+            self._time(log_time_ns)
         handler(envelope["payload"], topic, log_time_ns)
 
-    # --- per message type -------------------------------------------------------------------
+    def wants(self, kind: str, log_time_ns: int) -> bool:
+        """Would `on_message` use a message of this type now? (Lets the recorder skip decoding it.)"""
+        if kind == "gateway_state":
+            return log_time_ns - self._last_state_ns >= self.min_interval_ns
+        return kind in _HANDLED
+
+    # --- the gateway's states, as columns ---------------------------------------------------
+
+    def _column(self, entity: str, value: Any) -> None:
+        col = self._columns.get(entity)
+        if col is None:
+            # An entity first seen after some states (a joint's pressures) starts with gaps: None rows.
+            col = self._columns[entity] = [None] * (len(self._times) - 1)
+        col.append(value)
 
     def _on_gateway_state(self, p: dict[str, Any], topic: str, t: int) -> None:
-        log = self.rec.log
+        self._times.append(t)
+        add = self._column
         for name, key in (("cmo", "cmo_pose"), ("base", "base_pose")):
-            log(f"/world/{name}", rr.Transform3D(translation=_pos(p[key]), quaternion=_quat(p[key])))
+            add(f"/world/{name}", (_pos(p[key]), _quat_xyzw(p[key])))
         ee = _pos(p["ee_pose"])
         base = _pos(p["base_pose"])
-        log("/world/ee", rr.Points3D([ee], radii=0.03, colors=[(255, 60, 60)], labels=["end effector"]))
-        log("/world/arm", rr.LineStrips3D([[[base[0], base[1], ARM_MOUNT_Z], ee]], radii=0.02, colors=[(200, 80, 80)]))
-        cmo = _pos(p["cmo_pose"])
-        if t - self._last_path_ns >= 50_000_000:
-            self._last_path_ns = t
-            self._path.append(cmo)
-            if len(self._path) >= 2:
-                log("/world/cmo_path", rr.LineStrips3D([self._path], radii=0.008, colors=[(80, 160, 255)]))
+        add("/world/ee", ee)
+        add("/world/arm", [[base[0], base[1], ARM_MOUNT_Z], ee])
         d = p["arm_displacement"]
-        log("/plots/arm_displacement", rr.Scalars([d["x"], d["y"], d["z"]]))
+        add("/plots/arm_displacement", (d["x"], d["y"], d["z"]))
         c, m = p["base_twist_cmd"], p["base_twist_measured"]
-        log("/plots/base_velocity", rr.Scalars([c["vx"], c["vy"], m["vx"], m["vy"]]))
+        add("/plots/base_velocity", (c["vx"], c["vy"], m["vx"], m["vy"]))
         for j, ang in enumerate(p["joint_angles"]):
-            log(f"/plots/joint_angles/joint{j}", rr.Scalars([ang["u"], ang["v"]]))
+            add(f"/plots/joint_angles/joint{j}", (ang["u"], ang["v"]))
         for j, chambers in enumerate(p["chamber_pressures_kpa"]):
             if chambers:
-                log(f"/plots/chamber_pressures/joint{j}", rr.Scalars(chambers))
+                add(f"/plots/chamber_pressures/joint{j}", tuple(chambers))
         f = p["human_force"]
-        log("/plots/forces", rr.Scalars([f["x"], f["y"], f["z"]]))
+        add("/plots/forces", (f["x"], f["y"], f["z"]))
+        n = len(self._times)
+        for col in self._columns.values():  # an entity missing from this state: a gap, not a shift
+            if len(col) < n:
+                col.append(None)
+        if t - self._last_path_ns >= PATH_SAMPLE_NS:
+            self._last_path_ns = t
+            self._path.append(_pos(p["cmo_pose"]))
+            if len(self._path) >= 2 and t - self._path_logged_ns >= PATH_LOG_NS:
+                self._path_logged_ns = t
+                self._time(t)
+                self.rec.log("/world/cmo_path", rr.LineStrips3D([self._path], radii=0.008, colors=[(80, 160, 255)]))
+        if n >= BATCH_ROWS:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the collected gateway states to rerun, one `send_columns` per entity."""
+        if not self._times:
+            return
+        times = np.asarray(self._times, dtype=np.int64)
+        columns, self._times, self._columns = self._columns, [], {}
+        for entity, values in columns.items():
+            rows = [i for i, v in enumerate(values) if v is not None]
+            if not rows:
+                continue
+            t = times[rows]
+            index = [rr.TimeColumn("wall", timestamp=(t + self.wall_minus_mono_ns).astype("datetime64[ns]")),
+                     rr.TimeColumn("session_time",
+                                   duration=np.maximum(t - self.session_start_ns, 0).astype("timedelta64[ns]"))]
+            vals = [values[i] for i in rows]
+            if entity in ("/world/cmo", "/world/base"):
+                data = rr.Transform3D.columns(translation=np.array([v[0] for v in vals]),
+                                              quaternion=np.array([v[1] for v in vals]))
+            elif entity == "/world/ee":
+                data = rr.Points3D.columns(positions=np.array(vals))
+            elif entity == "/world/arm":
+                data = rr.LineStrips3D.columns(strips=vals)
+            else:
+                lengths = [len(v) for v in vals]
+                flat = np.fromiter((x for v in vals for x in v), dtype=np.float64, count=sum(lengths))
+                data = rr.Scalars.columns(scalars=flat).partition(lengths)
+            self.rec.send_columns(entity, indexes=index, columns=data)
+
+    # --- per message type -------------------------------------------------------------------
 
     def _on_task_goal(self, p: dict[str, Any], topic: str, t: int) -> None:
         self._path = []  # the trajectory shown is the current task's
@@ -169,3 +240,7 @@ class RerunView:
 
     def _on_clock_offset(self, p: dict[str, Any], topic: str, t: int) -> None:
         self.rec.log(f"/plots/clock_offset/{p['peer']}", rr.Scalars([p["offset_ns"] / 1e6]))
+
+
+_HANDLED = frozenset(name.removeprefix("_on_") for name in vars(RerunView) if name.startswith("_on_"))
+"""The message types the view shows."""
