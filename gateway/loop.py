@@ -417,7 +417,7 @@ class GatewayLoop:
             human = _world_vector(cmo, (float(fx), float(fy), float(fz)))
         rw = wrenches.get(cfg.robot_sensor)
         if rw is not None and rw.wrench is not None:
-            robot = _world_vector(cmo, tuple(float(v) for v in rw.wrench[:3]))  # type: ignore[arg-type]
+            robot = _world_vector(cmo, tuple(map(float, rw.wrench[:3])))  # type: ignore[arg-type]
         return Estimate(base, ee, q, twist, steer, human, robot, cmo)
 
     def _health_from(self, snap: dict[str, Any], est: Estimate, now_ns: int) -> Health:
@@ -454,8 +454,8 @@ class GatewayLoop:
         if pressure is not None:
             joints = [pressure.joints.get(j) for j in self.wiring.joints]
             if all(j is not None and j.t_ns for j in joints):
-                chambers = tuple(tuple(p / 1000.0 for p in j.measured) for j in joints)  # type: ignore[union-attr]
-                p_stamp = min(j.t_ns for j in joints)  # type: ignore[union-attr]
+                chambers = tuple([tuple([p / 1000.0 for p in j.measured]) for j in joints])  # type: ignore[union-attr]
+                p_stamp = min([j.t_ns for j in joints])  # type: ignore[union-attr]
             driver_faults += [self._fault_text(f) for f in pressure.faults if f.code not in _STALE_FAULTS]
         wrenches: dict[str, WrenchReading | None] = snap["wrenches"]
         f_stamps = [w.sample_t_ns if w is not None and w.sample_t_ns else None for n, w in wrenches.items()

@@ -468,7 +468,7 @@ class Supervisor:
     def _cap_twist(self, want: Twist2D, dt: float, limited: list[str]) -> Twist2D:
         lim = self.limits
         vx, vy, wz = want.v_x, want.v_y, want.omega
-        if not all(math.isfinite(v) for v in (vx, vy, wz)):
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(wz)):
             limited.append("non_finite")
             return Twist2D()
         speed = math.hypot(vx, vy)
@@ -492,16 +492,14 @@ class Supervisor:
         return Twist2D(vx, vy, wz)
 
     def _clamp_pressures(self, pressures: Sequence[Sequence[float]], limited: list[str]) -> tuple[tuple[float, ...], ...]:
-        lim = self.limits
+        lo, hi = self.limits.p_min_kpa, self.limits.p_max_kpa
+        isfinite = math.isfinite
         out: list[tuple[float, ...]] = []
         clipped = False
         for chambers in pressures:
-            row = []
-            for p in chambers:
-                q = lim.p_min_kpa if not math.isfinite(p) else min(lim.p_max_kpa, max(lim.p_min_kpa, p))
-                clipped |= q != p
-                row.append(q)
-            out.append(tuple(row))
+            row = tuple([min(hi, max(lo, p)) if isfinite(p) else lo for p in chambers])
+            clipped = clipped or row != tuple(chambers)  # a NaN is never equal: clipped
+            out.append(row)
         if clipped:
             limited.append("pressure")
         return tuple(out)

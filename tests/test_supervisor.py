@@ -176,6 +176,10 @@ def test_pressures_are_clamped_in_every_state_and_held_in_estop():
     sup, t = running()
     d = sup.step(ActuatorCommand(Twist2D(), ((250.0, -5.0, 120.0, math.nan),)), healthy(t + MS), t + MS)
     assert d.command.pressures_kpa == ((200.0, 0.0, 120.0, 0.0),) and "pressure" in d.limited
+    d = sup.step(ActuatorCommand(Twist2D(), ((100.0,) * 4, (100.0, math.nan, 100.0, 100.0))), healthy(t + MS), t + MS)
+    assert d.command.pressures_kpa == ((100.0,) * 4, (100.0, 0.0, 100.0, 100.0)) and "pressure" in d.limited  # a NaN alone
+    d = sup.step(ActuatorCommand(Twist2D(), ((0.0, 200.0, 100.0, 100.0),)), healthy(t + MS), t + MS)
+    assert d.command.pressures_kpa == ((0.0, 200.0, 100.0, 100.0),) and "pressure" not in d.limited  # the limits pass
     sup.step(move(0.0, p=150.0), healthy(t + 2 * MS), t + 2 * MS)
     sup.request(Event.ESTOP, t + 3 * MS, healthy(t + 3 * MS), READY)
     d = sup.step(move(0.0, p=20.0), healthy(t + 4 * MS), t + 4 * MS)

@@ -93,7 +93,7 @@ def _pressures(tau: list[float], p_bias_kpa: float, gains: MracGains) -> tuple[t
     for j in range(0, len(tau), 2):
         tu, tv = tau[j] * k, tau[j + 1] * k
         raw = (p_bias_kpa + tu, p_bias_kpa + -tu, p_bias_kpa + tv, p_bias_kpa + -tv)
-        row = tuple(min(max(r, lo), hi) for r in raw)  # np.clip, NaN kept
+        row = tuple([min(max(r, lo), hi) for r in raw])  # np.clip, NaN kept
         rows.append(row)
         clamped.append(raw[0] != row[0] or raw[1] != row[1])
         clamped.append(raw[2] != row[2] or raw[3] != row[3])
@@ -248,8 +248,8 @@ class JointMrac:
                     th, y, s = self._theta[i], rows[i], slides[i]
                     self._theta[i] = [th[j] - dt * gamma[j] * y[j] * s for j in range(4)]
 
-        still = all(abs(x - r) < g.steady_angle_tol for x, r in zip(qv, self._q_ref)) and \
-            all(abs(v) < g.steady_rate_tol for v in rates)
+        still = all([abs(x - r) < g.steady_angle_tol for x, r in zip(qv, self._q_ref)]) and \
+            all([abs(v) < g.steady_rate_tol for v in rates])
         self._steady_s = self._steady_s + dt if still else 0.0
         return MracOutput(tuple(tau), pressures, tuple(q_d), self._mode, self.steady)
 

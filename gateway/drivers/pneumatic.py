@@ -212,7 +212,7 @@ class MavlinkPressureLink(PressureLink):
             if len(values) != self._cfg.chambers:
                 faults.append(self.fault(name, "bad_command", f"{len(values)} pressures for {self._cfg.chambers} chambers; ignored"))
                 continue
-            if not all(math.isfinite(v) for v in values):
+            if not all(map(math.isfinite, values)):
                 faults.append(self.fault(name, "non_finite_command", f"{values}; last setpoint kept"))
                 continue
             if self.lifecycle is Lifecycle.ENABLED:
@@ -235,7 +235,7 @@ class MavlinkPressureLink(PressureLink):
 
     def _clamp(self, values: tuple[float, ...]) -> tuple[tuple[float, ...], bool]:
         lo, hi = self._cfg.min_pressure_pa, self._cfg.max_pressure_pa
-        out = tuple(min(max(v, lo), hi) for v in values)
+        out = tuple([min(max(v, lo), hi) for v in values])
         return out, out != values
 
     def _due(self, now: int) -> bool:
