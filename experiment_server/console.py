@@ -35,6 +35,7 @@ gateway (supervisor state), robot_ready, headset (connected: true/false), prompt
 
 from __future__ import annotations
 
+import atexit
 import queue
 import sys
 import threading
@@ -159,7 +160,7 @@ class ScriptedOperator:
                  out: Callable[[str], None] | None = None) -> None:
         self.rules = list(rules)
         self._clock = clock
-        self._out = out
+        self._out = off_loop(out)
         self._last: Rule | None = None
 
     def poll(self, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
@@ -236,7 +237,7 @@ class InteractiveConsole:
     def __init__(self, stream: TextIO = sys.stdin, out: Callable[[str], None] = print, *,
                  status_every_s: float = 5.0, clock: Callable[[], float] = time.monotonic) -> None:
         self._lines: queue.Queue[str | None] = queue.Queue()
-        self._out = out
+        self._out = off_loop(out)
         self._form: _Form | None = None
         self._shown: tuple[Any, ...] | None = None
         self._status_every_s = status_every_s
@@ -394,17 +395,76 @@ def format_view(v: RunnerView) -> str:
     return " | ".join(parts)
 
 
+# ----------------------------------------------------------------------------------- output
+
+
+class OffLoopOutput:
+    """Prints from its own thread: a slow terminal or a full pipe never holds up the session loop."""
+
+    def __init__(self, write: Callable[[str], None] = print) -> None:
+        self._write = write
+        self._lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=self._run, daemon=True, name="console-output").start()
+        _OUTPUTS.append(self)
+
+    def __call__(self, text: str) -> None:
+        self._lines.put(text)
+
+    def _run(self) -> None:
+        while True:
+            text = self._lines.get()
+            try:
+                self._write(text)
+            except (OSError, ValueError):  # a closed terminal: the session goes on
+                pass
+            finally:
+                self._lines.task_done()
+
+    def flush(self, timeout_s: float = 5.0) -> None:
+        """Wait (at most `timeout_s`: a stuck terminal must not hang the exit) until every line is written."""
+        q = self._lines
+        with q.all_tasks_done:
+            q.all_tasks_done.wait_for(lambda: not q.unfinished_tasks, timeout=timeout_s)
+
+
+_OUTPUTS: list[OffLoopOutput] = []
+
+
+def off_loop(out: Callable[[str], None] | None) -> Callable[[str], None] | None:
+    """The terminal (`print`) is written from a thread; any other callable (a test's list) is kept as it is."""
+    return OffLoopOutput(out) if out is print else out
+
+
+def flush_output() -> None:
+    for output in _OUTPUTS:
+        output.flush()
+
+
+atexit.register(flush_output)
+
+
 # ------------------------------------------------------------------------------------- loop
 
 
 def run_session(runner: Runner, operator: Any, *, linger_s: float = 0.3,
                 should_stop: Callable[[], bool] = lambda: False) -> int:
     """Drive `runner` with `operator` until quit (or, for a script, until the session ended)."""
+    try:
+        return _drive(runner, operator, linger_s, should_stop)
+    finally:
+        flush_output()  # what the console printed comes before whatever the caller prints next
+
+
+def _drive(runner: Runner, operator: Any, linger_s: float, should_stop: Callable[[], bool]) -> int:
     runner.begin()
     ended_at: float | None = None
+    warned = ""
     while not should_stop():
         runner.step()
         view = runner.view()
+        if view.loop_warning != warned:  # changes at most once every 10 s (Runner)
+            warned = view.loop_warning
+            operator.report(f"warning: {warned}")
         for action, args in operator.poll(view):
             if action == "quit":
                 return 0
