@@ -66,7 +66,7 @@ __all__ = [
 _ANGLE_EPS = 1e-9
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class ModuleCommand:
     """One module's command: steering angle (unwrapped rad), its rate (rad/s), wheel speed (m/s)."""
 
@@ -76,7 +76,7 @@ class ModuleCommand:
     target_angle: float  # where the steering is heading (unwrapped rad)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class SwerveCommand:
     """All modules for one tick; ``holding`` is True while REORIENT keeps the base stopped."""
 
@@ -85,7 +85,7 @@ class SwerveCommand:
     scale: float  # desaturation factor applied, <= 1
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class OdriveSetpoint:
     """What one module's two ODrive axes are sent."""
 
@@ -253,8 +253,10 @@ class SwerveDrive:
             self._theta[i] = new
             wheel = 0.0 if holding else speed * max(0.0, math.cos(target - new))
             modules.append(ModuleCommand(new, (new - old) / dt, wheel, target))
-        self._latched = {i: t for i, t in self._latched.items() if self._theta[i] != t}
-        self._unwinding = {i: t for i, t in self._unwinding.items() if self._theta[i] != t}
+        if self._latched:
+            self._latched = {i: t for i, t in self._latched.items() if self._theta[i] != t}
+        if self._unwinding:
+            self._unwinding = {i: t for i, t in self._unwinding.items() if self._theta[i] != t}
         return SwerveCommand(tuple(modules), holding, scale)
 
     def _in_range(self, a: float) -> bool:
