@@ -17,7 +17,7 @@ import yaml
 
 from gateway.drivers.base import AxisSetpoint, Lifecycle, NotConnectedError
 from gateway.drivers.config import DEFAULT_PATH, OdriveConfig, parse_hardware_config
-from gateway.drivers.odrive import OdriveAxes, from_message, to_message
+from gateway.drivers.odrive import OdriveAxes, from_message, node_filters, to_message
 from gateway.drivers.odrive_sim import OdriveSimulator, SimulatedOdriveAxes
 from protocols import odrive_can as oc
 from protocols.odrive_can import AxisError, AxisState, CmdId, ControlMode, InputMode
@@ -96,6 +96,17 @@ class Sniffer:
 
     def close(self) -> None:
         self.bus.shutdown()
+
+
+@pytest.mark.parametrize("nodes", [list(range(8)), [0, 1, 2, 3, 5], [7, 8], [1, 2, 3, 4, 5, 6], list(range(64)), [63], []])
+def test_receive_filters_pass_exactly_the_configured_nodes(nodes: list[int]) -> None:
+    filters = node_filters(nodes)
+    for can_id in range(oc.STANDARD_ID_MAX + 1):
+        passed = any((f["can_id"] ^ can_id) & f["can_mask"] == 0 for f in filters)
+        assert passed == (can_id >> oc.CMD_ID_BITS in nodes), hex(can_id)
+    assert all(f["extended"] is False for f in filters)
+    if nodes == list(range(8)):
+        assert filters == [{"can_id": 0, "can_mask": 0x700, "extended": False}]  # one comparison per frame
 
 
 # ----------------------------------------------------------------------------- bring-up

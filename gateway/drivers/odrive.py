@@ -106,8 +106,24 @@ def from_message(msg: can.Message) -> oc.Frame:
 
 
 def node_filters(node_ids: list[int]) -> list[dict[str, int | bool]]:
-    """python-can receive filters: every command of these nodes, standard IDs only."""
-    return [{"can_id": n << oc.CMD_ID_BITS, "can_mask": oc.NODE_MASK, "extended": False} for n in node_ids]
+    """python-can receive filters passing every command of exactly these nodes, standard IDs only.
+
+    Nodes that fill an aligned power-of-two block share one filter (the eight axes 0..7: one
+    filter, mask 0x700), so a received frame is matched in one comparison, not one per node
+    (python-can filters the virtual bus in software; socketcan loads fewer kernel filters).
+    """
+    nodes = set(node_ids)
+    filters: list[dict[str, int | bool]] = []
+    for n in sorted(nodes):
+        if n not in nodes:
+            continue  # inside a block already taken
+        size = 1
+        while n % (2 * size) == 0 and 2 * size <= oc.NODE_ID_MAX + 1 and all(n + k in nodes for k in range(2 * size)):
+            size *= 2
+        nodes -= set(range(n, n + size))
+        filters.append({"can_id": n << oc.CMD_ID_BITS, "can_mask": oc.NODE_MASK & ~((size - 1) << oc.CMD_ID_BITS),
+                        "extended": False})
+    return filters
 
 
 class OdriveAxes(MotorAxes):
