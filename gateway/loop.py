@@ -427,11 +427,11 @@ class GatewayLoop:
         axes_health: list[AxisHealth] = []
         axes: AxesReading | None = snap["axes"]
         if axes is not None:
-            errors = {f.source.split(" ")[0]: f.detail for f in axes.faults if f.code in ("axis_error", "watchdog")}
+            errors = {f.source.split(" ")[0]: f.detail for f in axes.faults if f.code in ("axis_error", "watchdog")} \
+                if axes.faults else {}
             for name, fb in axes.axes.items():
-                axes_health.append(AxisHealth(name, fb.axis_error, errors.get(name, ""),
-                                              fb.state == CLOSED_LOOP_CONTROL, fb.heartbeat_t_ns or None,
-                                              watchdog_only=fb.axis_error == WATCHDOG_TIMER_EXPIRED))
+                axes_health.append(AxisHealth(name, fb.axis_error, errors.get(name, ""), fb.state == CLOSED_LOOP_CONTROL,
+                                              fb.heartbeat_t_ns or None, fb.axis_error == WATCHDOG_TIMER_EXPIRED))
             for f in axes.faults:
                 if f.code in _CAN_FAULTS:
                     can_errors.append(f"{f.source}: {f.detail}")
@@ -465,7 +465,8 @@ class GatewayLoop:
             if w is not None:
                 if w.status:
                     driver_faults.append(f"force[{w.sensor}]: status word 0x{w.status:08x}")
-                driver_faults += [self._fault_text(f) for f in w.faults if f.code not in _STALE_FAULTS]
+                if w.faults:
+                    driver_faults += [self._fault_text(f) for f in w.faults if f.code not in _STALE_FAULTS]
         speed = est.twist_measured.speed() if est.twist_measured is not None else None
         return Health(
             server_heartbeat_ns=self._deadman.last_heartbeat_ns,

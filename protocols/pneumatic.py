@@ -68,6 +68,14 @@ def _field_slices(kind: type[mav.MAVLink_message]) -> tuple[tuple[int, int], ...
 
 _SLICES = {kind.id: _field_slices(kind) for kind in mav.mavlink_map.values()}
 
+
+_MCRF4XX = mav.mcrf4xx  # fastcrc's C function when the generated module found it, else None
+
+
+def _x25(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data``: what ``mav.x25crc(data).crc`` computes, without its object."""
+    return _MCRF4XX(data, 0xFFFF) if _MCRF4XX is not None else mav.x25crc(data).crc  # type: ignore[no-any-return]
+
 PNEU_MODE_VENT = mav.PNEU_MODE_VENT
 PNEU_MODE_HOLD = mav.PNEU_MODE_HOLD
 PNEU_MODE_TRACK = mav.PNEU_MODE_TRACK
@@ -147,7 +155,7 @@ class PneumaticCodec:
         signed = signing.sign_outgoing
         frame = _HEADER.pack(mav.PROTOCOL_MARKER_V2, len(payload), mav.MAVLINK_IFLAG_SIGNED if signed else 0, 0,
                              m.seq, m.srcSystem, m.srcComponent, kind.id & 0xFFFF, kind.id >> 16) + payload
-        frame += _CRC.pack(mav.x25crc(frame[1:] + bytes((kind.crc_extra,))).crc)
+        frame += _CRC.pack(_x25(frame[1:] + bytes((kind.crc_extra,))))
         if signed:
             frame += _LINK_AND_TIMESTAMP.pack(signing.link_id, signing.timestamp)[:7]
             frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
@@ -212,9 +220,8 @@ class PneumaticCodec:
         msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
         kind = mav.mavlink_map.get(msg_id)
         if kind is not None:
-            crc = mav.x25crc(frame[1:_HEADER_LEN + length])
-            crc.accumulate(bytes([kind.crc_extra]))
-            if crc.crc != int.from_bytes(frame[_HEADER_LEN + length:_HEADER_LEN + length + 2], "little"):
+            crc = _x25(frame[1:_HEADER_LEN + length] + bytes((kind.crc_extra,)))
+            if crc != int.from_bytes(frame[_HEADER_LEN + length:_HEADER_LEN + length + 2], "little"):
                 s.crc_errors += 1
                 return None
         if hashlib.sha256(self._key + frame[:-6]).digest()[:6] != frame[-6:]:
