@@ -130,20 +130,40 @@ class NullRecorder:
 
 
 class LoopHealth:
-    """The session loop's turn times: every turn kept (4 bytes each, ~3 MB an hour) for exact percentiles."""
+    """The session loop's turn times, and the console's warning about slow ones.
 
-    def __init__(self, slow_ns: int = SLOW_TURN_NS) -> None:
+    Every turn is kept (4 bytes each, ~3 MB an hour) for exact percentiles. A turn over `slow_ns`
+    makes a new `warning` at most once every `warn_every_ns` (the console shows it when it changes).
+    """
+
+    def __init__(self, slow_ns: int = SLOW_TURN_NS, warn_every_ns: int = LOOP_WARNING_EVERY_NS,
+                 stall_s: float = 1.0) -> None:
         self.slow_ns = slow_ns
+        self.warn_every_ns = warn_every_ns
+        self.stall_s = stall_s
         self._turns_ms = array("f")
         self.over = 0
         self.max_ns = 0
+        self.warning = ""
+        self._warned_ns: int | None = None
+        self._slow_unwarned = 0
 
-    def add(self, turn_ns: int) -> None:
+    def add(self, turn_ns: int, now_ns: int) -> None:
         self._turns_ms.append(turn_ns / 1e6)
-        if turn_ns > self.slow_ns:
-            self.over += 1
         if turn_ns > self.max_ns:
             self.max_ns = turn_ns
+        if turn_ns <= self.slow_ns:
+            return
+        self.over += 1
+        self._slow_unwarned += 1
+        if self._warned_ns is not None and now_ns - self._warned_ns < self.warn_every_ns:
+            return
+        since = "" if self._warned_ns is None else f" ({self._slow_unwarned} over 50 ms since the last warning)"
+        self.warning = (f"slow server loop: a turn took {turn_ns / 1e6:.0f} ms{since}; {self.over} of {self.turns} "
+                        f"turns so far. The robot stops only if the loop stops for {self.stall_s:.1f} s "
+                        "(slow disk or a busy PC?)")
+        self._warned_ns = now_ns
+        self._slow_unwarned = 0
 
     @property
     def turns(self) -> int:
@@ -217,12 +237,9 @@ class Runner:
         self._next_ui_ns = 0
         self.headset.set_session_id(session.session_id)
         self.finished = False
-        self.loop = LoopHealth()
+        self.loop = LoopHealth(stall_s=gateway.loop_stall_ns / 1e9)
         self._turn_start_ns: int | None = None
         self._turn_idle_ns = 0
-        self._loop_warning = ""
-        self._warned_ns: int | None = None
-        self._slow_since_warning = 0
         self.alignment_limits = alignment_limits or AlignmentLimits()
         self._alignment = self._stored_alignment()
         # Compile every validator now: compiling one on its first use mid-session takes long enough
@@ -271,23 +288,9 @@ class Runner:
         """
         start = self._clock_ns()
         if self._turn_start_ns is not None:
-            self._turned(start - self._turn_start_ns - self._turn_idle_ns, start)
+            self.loop.add(start - self._turn_start_ns - self._turn_idle_ns, start)
         self._turn_start_ns = start
         self._turn(max(0, int(timeout_ms)))
-
-    def _turned(self, took_ns: int, now: int) -> None:
-        self.loop.add(took_ns)
-        if took_ns <= SLOW_TURN_NS:
-            return
-        self._slow_since_warning += 1
-        if self._warned_ns is not None and now - self._warned_ns < LOOP_WARNING_EVERY_NS:
-            return
-        since = "" if self._warned_ns is None else f" ({self._slow_since_warning} over 50 ms since the last warning)"
-        self._loop_warning = (f"slow server loop: a turn took {took_ns / 1e6:.0f} ms{since}; "
-                              f"{self.loop.over} of {self.loop.turns} turns so far. The robot stops only if the "
-                              f"loop stops for {self.gateway.loop_stall_ns / 1e9:.1f} s (slow disk or a busy PC?)")
-        self._warned_ns = now
-        self._slow_since_warning = 0
 
     def _turn(self, wait_ms: int) -> None:
         t0 = self._clock_ns()
@@ -345,7 +348,7 @@ class Runner:
             headsets=tuple(c.client_id for c in self.headset.clients() if c.live), gateway=self.gateway.health(),
             prompt=e.current_prompt(), ended=e.ended, ended_status=snap["ended_status"],
             refusal=e.change_refusal, applying=e.describe_change(), gateway_answer=e.operator_answer,
-            alignment=self._alignment, loop_warning=self._loop_warning)
+            alignment=self._alignment, loop_warning=self.loop.warning)
 
     # -- commit, then act --------------------------------------------------------------------
 

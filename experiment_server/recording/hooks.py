@@ -144,6 +144,11 @@ class FolderRecorder(NullRecorder):
     def on_loop_health(self, summary: Mapping[str, Any]) -> None:
         self._send(encode_control("manifest", fields={"server_loop": dict(summary)}))
 
+    @property
+    def recorder_alive(self) -> bool:
+        """False once the recorder process has ended (its report pipe closed)."""
+        return not self._gone and self._proc.poll() is None
+
     def stats(self) -> dict[str, Any]:
         """manifest.json `recording`: what the hand-off did."""
         return {"messages_handed_off": self.handed_off, "backpressure_waits": self.backpressure_waits,
@@ -196,11 +201,13 @@ class FolderRecorder(NullRecorder):
             return
         except zmq.Again:
             pass
-        if self._gone or self._proc.poll() is not None:
+        if not self.recorder_alive:
             self._lose(frame)
             return
         # Back-pressure: the recorder is behind by `capacity` messages. Wait for room (never drop).
-        self.backpressure_waits += 1
+        # Counted for messages (the session's waits); a control frame (the close) waits uncounted.
+        message = frame[:1] == b"M"
+        self.backpressure_waits += message
         t0 = time.monotonic()
         try:
             while True:
@@ -211,11 +218,13 @@ class FolderRecorder(NullRecorder):
                         return
                     except zmq.Again:
                         continue
-                if self._gone or self._proc.poll() is not None:
+                if not self.recorder_alive:
                     self._lose(frame)
                     return
         finally:
             waited = time.monotonic() - t0
+            if not message:
+                return
             self.backpressure_wait_s += waited
             self._warn(f"the recorder is behind: the session loop waited {waited * 1000:.0f} ms for it "
                        f"({self.backpressure_waits} waits, {self.backpressure_wait_s:.1f} s in all; nothing is dropped)")

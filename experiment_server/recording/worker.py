@@ -77,7 +77,8 @@ def unsalvaged(parts: Path) -> list[int]:
 
 
 def complete_mcap(path: Path) -> int | None:
-    """Message count of a finished MCAP (summary and footer present), None for a killed one."""
+    """Messages recorded in a finished MCAP (summary and footer present; the Foxglove copies not
+    counted), None for a killed one."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
@@ -88,7 +89,8 @@ def complete_mcap(path: Path) -> int | None:
         return None
     if summary is None or summary.statistics is None:
         return None
-    return summary.statistics.message_count
+    return sum(n for cid, n in summary.statistics.channel_message_counts.items()
+               if not summary.channels[cid].topic.startswith("/foxglove/"))
 
 
 def take_over_earlier(folder: Path, *, resumed: bool) -> list[int]:
