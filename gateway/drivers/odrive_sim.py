@@ -43,7 +43,7 @@ from can.interfaces.virtual import VirtualBus
 
 from gateway.drivers.base import Clock, SimulatedDevice, Status
 from gateway.drivers.config import OdriveConfig
-from gateway.drivers.odrive import OdriveAxes, from_message, to_message
+from gateway.drivers.odrive import OdriveAxes, from_message
 from protocols import odrive_can as oc
 from protocols.odrive_can import AxisError, AxisState, ControlMode, Firmware, InputMode
 
@@ -55,26 +55,38 @@ BUS_VOLTAGE = 24.0
 class SimulatorBus(VirtualBus):
     """python-can's ``virtual`` bus, as the simulated nodes' end of the channel.
 
-    Unchanged semantics (same channel registry and queues, every other end of the channel
-    gets its own copy of each frame, stamped and marked received as ``VirtualBus.send``
-    does); the copy is built field by field instead of by ``copy.deepcopy``, which cost
-    more than the rest of a simulated node's pass. ``pending()`` takes every frame queued
-    for this end, as ``recv(timeout=0)`` until None would (this end sets no filters).
+    Unchanged semantics (the same channel registry and queues; every other end of the
+    channel gets its own copy of each frame, stamped and marked received as
+    ``VirtualBus.send`` does). The copy is built field by field instead of by
+    ``copy.deepcopy``, which cost more than the rest of a simulated node's pass, and
+    ``send_frame`` builds the copies straight from an ``odrive_can.Frame``. ``pending()``
+    takes every frame queued for this end now, as ``recv(timeout=0)`` until None would
+    (this end sets no filters).
     """
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._deliver(msg.timestamp if self.preserve_timestamps else time.time(), msg.arbitration_id,
+                      msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.dlc, msg.data, msg.is_fd,
+                      msg.bitrate_switch, msg.error_state_indicator, timeout)
+
+    def send_frame(self, frame: oc.Frame) -> None:
+        """``send(to_message(frame))`` without the intermediate message."""
+        self._deliver(time.time(), frame.arbitration_id, False, frame.is_remote, False, frame.dlc, frame.data,
+                      False, False, False, None)
+
+    def _deliver(self, timestamp: float, arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
+                 is_error_frame: bool, dlc: int, data: bytes | bytearray, is_fd: bool, bitrate_switch: bool,
+                 error_state_indicator: bool, timeout: float | None) -> None:
         self._check_if_open()
-        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
-        data = msg.data
         all_sent = True
         for bus_queue in self.channel:
             if bus_queue is self.queue and not self.receive_own_messages:
                 continue
-            copy = can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                               is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
-                               channel=self.channel_id, dlc=msg.dlc, data=bytearray(data), is_fd=msg.is_fd,
-                               is_rx=bus_queue is not self.queue, bitrate_switch=msg.bitrate_switch,
-                               error_state_indicator=msg.error_state_indicator)
+            copy = can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=is_extended_id,
+                               is_remote_frame=is_remote_frame, is_error_frame=is_error_frame,
+                               channel=self.channel_id, dlc=dlc, data=bytearray(data), is_fd=is_fd,
+                               is_rx=bus_queue is not self.queue, bitrate_switch=bitrate_switch,
+                               error_state_indicator=error_state_indicator)
             try:
                 bus_queue.put(copy, block=True, timeout=timeout)
             except queue.Full:
@@ -84,13 +96,9 @@ class SimulatorBus(VirtualBus):
 
     def pending(self) -> list[can.Message]:
         self._check_if_open()
-        out: list[can.Message] = []
-        get = self.queue.get_nowait
-        try:
-            while True:
-                out.append(get())
-        except queue.Empty:
-            return out
+        rx = self.queue
+        n = rx.qsize()  # only this end takes from its queue: all n are there
+        return [rx.get_nowait() for _ in range(n)] if n else []
 
 
 @dataclass(frozen=True)
@@ -264,29 +272,32 @@ class OdriveSimulator(SimulatedDevice):
     def step_to(self, now: int) -> None:
         """One pass at time ``now``: take the host's frames, move the motors, send what is due.
 
-        A second pass at the same instant with nothing received and no test hook in between
-        would change nothing (no time to move, nothing due), so it is skipped.
+        A second pass at the same instant with nothing received, nothing due and no test hook
+        in between would change nothing (no time to move), so it is skipped.
         """
         bus = self._bus
         if bus is None:
             return
         received = bus.pending()
-        for msg in received:
-            self._receive(bus, msg, now)
-        if not received and now == self._last_step_ns and not self._touched:
+        if received:
+            with self._lock:
+                replies = [frame for msg in received for frame in self._handle(msg, now)]
+            for frame in replies:  # each in the order its request came, as if answered one by one
+                bus.send_frame(frame)
+        elif now == self._last_step_ns and now < self._next_due_ns and not self._touched:
             return
         with self._lock:
             self._touched = False
             self._step(now)
             out = self._cyclic(now) if now >= self._next_due_ns else []
         for frame in out:
-            bus.send(to_message(frame))
+            bus.send_frame(frame)
 
     def _receive(self, bus: SimulatorBus, msg: can.Message, now: int) -> None:
         with self._lock:
             replies = self._handle(msg, now)
         for frame in replies:
-            bus.send(to_message(frame))
+            bus.send_frame(frame)
 
     def _run(self) -> None:
         bus = self._bus

@@ -134,7 +134,8 @@ class PressureControllerSim(SimulatedDevice):
         sock = self._sock
         if sock is None:
             return
-        self._receive(sock)
+        if not self._receive(sock) and now == self._last_ns and now < min(self._next_state_ns, self._next_hb_ns):
+            return  # the same instant again, nothing new and nothing due: this pass would change nothing
         with self._lock:
             self._step(now, max(0.0, (now - self._last_ns) / 1e9))
         self._last_ns = now
@@ -165,12 +166,15 @@ class PressureControllerSim(SimulatedDevice):
             select.select([sock], [], [], min(wait, 0.01))
             self.step_to(self._clock())
 
-    def _receive(self, sock: socket.socket) -> None:
+    def _receive(self, sock: socket.socket) -> int:
+        """Take every datagram waiting; how many there were."""
+        count = 0
         while True:
             try:
                 data, addr = sock.recvfrom(4096)
             except (BlockingIOError, OSError):
-                return
+                return count
+            count += 1
             if self._paused.is_set():
                 continue
             messages = self.codec.decode(data)
@@ -206,20 +210,26 @@ class PressureControllerSim(SimulatedDevice):
             self._mode[j] = pn.PNEU_MODE_VENT
 
     def _step(self, now: int, dt: float) -> None:
-        timeout_ns = int(self.sim.command_timeout_s * 1e9)
-        alpha = min(1.0, dt / self.sim.tau_s)
+        sim = self.sim
+        timeout_ns = int(sim.command_timeout_s * 1e9)
+        alpha = min(1.0, dt / sim.tau_s)
+        supply = sim.supply_pressure_pa
+        vent = pn.PNEU_MODE_VENT
         for j in range(self._n):
             if self._mode[j] == pn.PNEU_MODE_TRACK and now - self._last_cmd_ns[j] > timeout_ns:
                 self._flags[j] |= pn.mav.PNEU_FAULT_COMMAND_TIMEOUT
-                self._mode[j] = pn.PNEU_MODE_VENT if self.sim.timeout_action == "vent" else pn.PNEU_MODE_HOLD
+                self._mode[j] = vent if sim.timeout_action == "vent" else pn.PNEU_MODE_HOLD
+            p = self._p[j]
             supply_low = False
-            for c in range(4):
-                if self._mode[j] == pn.PNEU_MODE_VENT:
-                    target = 0.0
-                else:
-                    target = min(self._set[j][c], self.sim.supply_pressure_pa)
-                    supply_low |= self._set[j][c] > self.sim.supply_pressure_pa
-                self._p[j][c] += alpha * (target - self._p[j][c])
+            if self._mode[j] == vent:
+                for c in range(4):
+                    p[c] += alpha * (0.0 - p[c])
+            else:
+                setpoints = self._set[j]
+                for c in range(4):
+                    sp = setpoints[c]
+                    supply_low |= sp > supply
+                    p[c] += alpha * (min(sp, supply) - p[c])
             if supply_low:
                 self._flags[j] |= pn.mav.PNEU_FAULT_SUPPLY_LOW
             else:

@@ -147,6 +147,7 @@ class PlanarPlant:
         self._arm_force = (0.0, 0.0)
         self._x_rest = [float(v) for v in self._q_rest] + [1.0] * len(params.arm.joint_lengths)
         self._x_arm = list(self._x_rest)
+        self._x_arm_before = self._x_arm  # the solution before last: with the last, the start of the next solve
         self._state = self._read()
 
     # ----------------------------------------------------------------- geometry
@@ -266,7 +267,10 @@ class PlanarPlant:
         d = self._state.arm_displacement
         rest = self._rest_xyz
         target = (rest[0] + d[0], rest[1] + d[1], rest[2], self._rest_yaw + d[2])
-        self._x_arm = self._chain.solve(self._x_arm, self._x_rest, target)
+        # Start from the last two solutions extrapolated (the arm moves smoothly between the
+        # link trackers' samples): a step or two fewer than starting from the last one.
+        start = [2.0 * a - b for a, b in zip(self._x_arm, self._x_arm_before)]
+        self._x_arm_before, self._x_arm = self._x_arm, self._chain.solve(start, self._x_rest, target)
         n = len(self._p.arm.joint_lengths)
         q, scale = self._x_arm[:2 * n], self._x_arm[2 * n:]
         bases, tips, ee = self._chain.frames(self._x_arm)
@@ -351,64 +355,90 @@ class _ArmChain:
         return bases, tips, _compose(frame, self._tip_to_ee)
 
     def features(self, x: Sequence[float]) -> tuple[Vec3, float, list[list[float]]]:
-        """End-effector position, yaw, and d(x, y, z, yaw)/dx (4 rows), at x."""
+        """End-effector position, yaw, and d(x, y, z, yaw)/dx (4 rows), at x.
+
+        d/dθ of the end effector for a coordinate θ of joint j is P_j (dJ_j/dθ) S_j, with P_j
+        the base disk's frame and S_j the end effector seen from the tip disk; written out
+        entry by entry (the inner loop of the solver).
+        """
         n = self._n
+        lengths, links = self._lengths, self._links
         prefix: list[Mat3] = []
         joints: list[tuple[Mat3, Vec3, float, float]] = []
-        r, p = self._mount
+        r, (px, py, pz) = self._mount
         for j in range(n):
             prefix.append(r)
-            jr, jp, a, b = self._joint(x[2 * j], x[2 * j + 1], self._lengths[j] * x[2 * n + j])
-            joints.append((jr, jp, a, b))
-            q = _mv(r, jp)
-            p = (p[0] + q[0], p[1] + q[1], p[2] + q[2])
+            jr, (qx, qy, qz), a, b = joint = self._joint(x[2 * j], x[2 * j + 1], lengths[j] * x[2 * n + j])
+            joints.append(joint)
+            r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
+            px += r0 * qx + r1 * qy + r2 * qz
+            py += r3 * qx + r4 * qy + r5 * qz
+            pz += r6 * qx + r7 * qy + r8 * qz
             r = _mm(r, jr)
-            if j < len(self._links):
-                link = self._links[j]
-                p = (p[0] + r[2] * link, p[1] + r[5] * link, p[2] + r[8] * link)
+            if j < len(links):
+                link = links[j]
+                px, py, pz = px + r[2] * link, py + r[5] * link, pz + r[8] * link
         er, ep = self._tip_to_ee
-        q = _mv(r, ep)
-        pos = (p[0] + q[0], p[1] + q[1], p[2] + q[2])
-        rot = _mm(r, er)
-        t00, t10 = rot[0], rot[3]
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
+        ex, ey, ez = ep
+        pos = (px + r0 * ex + r1 * ey + r2 * ez, py + r3 * ex + r4 * ey + r5 * ez, pz + r6 * ex + r7 * ey + r8 * ez)
+        t00 = r0 * er[0] + r1 * er[3] + r2 * er[6]
+        t10 = r3 * er[0] + r4 * er[3] + r5 * er[6]
         yaw_den = t00 * t00 + t10 * t10
-        jac = [[0.0] * (3 * n) for _ in range(4)]
+        size = 3 * n
+        jx, jy, jz, jw = [0.0] * size, [0.0] * size, [0.0] * size, [0.0] * size
         # Backward: the end effector seen from each joint's tip disk (position, and its x axis).
-        sp: Vec3 = ep
-        sc: Vec3 = (er[0], er[3], er[6])
+        sx, sy, sz = ep
+        cx, cy, cz = er[0], er[3], er[6]
         for j in range(n - 1, -1, -1):
-            if j < len(self._links):
-                sp = (sp[0], sp[1], sp[2] + self._links[j])
-            jr, jp, a, b = joints[j]
+            if j < len(links):
+                sz += links[j]
+            jr, (qx, qy, qz), a, b = joints[j]
             u, v = x[2 * j], x[2 * j + 1]
-            length = self._lengths[j] * x[2 * n + j]
+            rest_length = lengths[j]
+            length = rest_length * x[2 * n + j]
             big_a, big_b = _sinc_slopes(math.hypot(u, v))
             uu, vv, uv = u * u, v * v, u * v
-            w2 = uu + vv
-            k22 = big_b * w2 + 2.0 * b
-            d_u = (-big_b * u * vv, big_b * uu * v + b * v, big_a * uv,
-                   big_b * uu * v + b * v, -big_b * uu * u - 2.0 * b * u, -big_a * uu - a,
-                   -big_a * uv, big_a * uu + a, -k22 * u)
-            d_v = (-big_b * vv * v - 2.0 * b * v, big_b * u * vv + b * u, big_a * vv + a,
-                   big_b * u * vv + b * u, -big_b * uu * v, -big_a * uv,
-                   -big_a * vv - a, big_a * uv, -k22 * v)
-            dp_u = (length * big_b * uv, -length * (big_b * uu + b), length * big_a * u)
-            dp_v = (length * (big_b * vv + b), -length * big_b * uv, length * big_a * v)
-            pr = prefix[j]
-            for col, d_rot, d_pos in ((2 * j, d_u, dp_u), (2 * j + 1, d_v, dp_v)):
-                m = _mv(d_rot, sp)
-                dpos = _mv(pr, (m[0] + d_pos[0], m[1] + d_pos[1], m[2] + d_pos[2]))
-                dcol = _mv(pr, _mv(d_rot, sc))
-                jac[0][col], jac[1][col], jac[2][col] = dpos
-                jac[3][col] = (t00 * dcol[1] - t10 * dcol[0]) / yaw_den
-            ds = _mv(pr, (self._lengths[j] * v * b, -self._lengths[j] * u * b, self._lengths[j] * a))
+            k22 = big_b * (uu + vv) + 2.0 * b
+            p0, p1, p2, p3, p4, p5, p6, p7, p8 = prefix[j]
+            # dR/du and dp/du
+            e01 = big_b * uu * v + b * v
+            d00, d02, d11, d12 = -big_b * u * vv, big_a * uv, -big_b * uu * u - 2.0 * b * u, -big_a * uu - a
+            d20, d21, d22 = -big_a * uv, big_a * uu + a, -k22 * u
+            mx = d00 * sx + e01 * sy + d02 * sz + length * big_b * uv
+            my = e01 * sx + d11 * sy + d12 * sz - length * (big_b * uu + b)
+            mz = d20 * sx + d21 * sy + d22 * sz + length * big_a * u
+            wx, wy, wz = d00 * cx + e01 * cy + d02 * cz, e01 * cx + d11 * cy + d12 * cz, d20 * cx + d21 * cy + d22 * cz
+            col = 2 * j
+            jx[col] = p0 * mx + p1 * my + p2 * mz
+            jy[col] = p3 * mx + p4 * my + p5 * mz
+            jz[col] = p6 * mx + p7 * my + p8 * mz
+            jw[col] = (t00 * (p3 * wx + p4 * wy + p5 * wz) - t10 * (p0 * wx + p1 * wy + p2 * wz)) / yaw_den
+            # dR/dv and dp/dv
+            e01 = big_b * u * vv + b * u
+            d00, d02, d11, d12 = -big_b * vv * v - 2.0 * b * v, big_a * vv + a, -big_b * uu * v, -big_a * uv
+            d20, d21, d22 = -big_a * vv - a, big_a * uv, -k22 * v
+            mx = d00 * sx + e01 * sy + d02 * sz + length * (big_b * vv + b)
+            my = e01 * sx + d11 * sy + d12 * sz - length * big_b * uv
+            mz = d20 * sx + d21 * sy + d22 * sz + length * big_a * v
+            wx, wy, wz = d00 * cx + e01 * cy + d02 * cz, e01 * cx + d11 * cy + d12 * cz, d20 * cx + d21 * cy + d22 * cz
+            col += 1
+            jx[col] = p0 * mx + p1 * my + p2 * mz
+            jy[col] = p3 * mx + p4 * my + p5 * mz
+            jz[col] = p6 * mx + p7 * my + p8 * mz
+            jw[col] = (t00 * (p3 * wx + p4 * wy + p5 * wz) - t10 * (p0 * wx + p1 * wy + p2 * wz)) / yaw_den
+            # d/d(extension): the arc scales, the rotation does not change
+            mx, my, mz = rest_length * v * b, -rest_length * u * b, rest_length * a
             col = 2 * n + j
-            jac[0][col], jac[1][col], jac[2][col] = ds
+            jx[col] = p0 * mx + p1 * my + p2 * mz
+            jy[col] = p3 * mx + p4 * my + p5 * mz
+            jz[col] = p6 * mx + p7 * my + p8 * mz
             # Step back over the joint: the end effector seen from its base disk.
-            q = _mv(jr, sp)
-            sp = (q[0] + jp[0], q[1] + jp[1], q[2] + jp[2])
-            sc = _mv(jr, sc)
-        return pos, math.atan2(t10, t00), jac
+            q0, q1, q2, q3, q4, q5, q6, q7, q8 = jr
+            sx, sy, sz = (q0 * sx + q1 * sy + q2 * sz + qx, q3 * sx + q4 * sy + q5 * sz + qy,
+                          q6 * sx + q7 * sy + q8 * sz + qz)
+            cx, cy, cz = q0 * cx + q1 * cy + q2 * cz, q3 * cx + q4 * cy + q5 * cz, q6 * cx + q7 * cy + q8 * cz
+        return pos, math.atan2(t10, t00), [jx, jy, jz, jw]
 
     def solve(self, x0: Sequence[float], x_rest: Sequence[float], target: Sequence[float]) -> list[float]:
         """Joint angles and bellows extensions that put the end effector at (x, y, z, yaw), nearest rest.
