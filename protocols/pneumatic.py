@@ -61,12 +61,18 @@ _LINK_AND_TIMESTAMP = struct.Struct("<BQ")  # the first 7 bytes are the signatur
 _NEW_STREAM_SLACK = 6000 * 1000
 
 
-def _field_slices(kind: type[mav.MAVLink_message]) -> tuple[tuple[int, int], ...]:
-    """(first wire value, count) of each constructor argument, from the generated layout tables."""
-    return tuple((sum(kind.lengths[:order]), kind.lengths[order]) for order in kind.orders)
+def _field_slices(kind: type[mav.MAVLink_message]) -> tuple[tuple[str, int, int, bool], ...]:
+    """(name, first wire value, count, is a char array) of each field in constructor order, from the
+    generated layout tables (a char[N] field unpacks as one bytes value)."""
+    return tuple((name, sum(kind.lengths[:order]), kind.lengths[order], kind.fieldtypes[i] == "char")
+                 for i, (name, order) in enumerate(zip(kind.fieldnames, kind.orders)))
 
 
 _SLICES = {kind.id: _field_slices(kind) for kind in mav.mavlink_map.values()}
+#: What pymavlink's message constructors store besides the fields (the same for every message of a kind).
+_BOOKKEEPING = {kind.id: {"_fieldnames": kind.fieldnames, "_type": kind.msgname, "_instances": None,
+                          "_instance_field": kind.instance_field, "_instance_offset": kind.instance_offset}
+                for kind in mav.mavlink_map.values()}
 
 
 _MCRF4XX = mav.mcrf4xx  # fastcrc's C function when the generated module found it, else None
@@ -265,18 +271,21 @@ class PneumaticCodec:
 
     @staticmethod
     def _message(kind: type[mav.MAVLink_message], frame: bytes, length: int, incompat: int) -> mav.MAVLink_message:
-        """The message object of a verified frame, its fields and bookkeeping as pymavlink's decode sets them."""
+        """The message object of a verified frame, with the attributes pymavlink's decode gives it
+        (filled in directly: pymavlink's constructors only store them)."""
         end = _HEADER_LEN + length
         payload = frame[_HEADER_LEN:end]
         size = kind.unpacker.size
         values = kind.unpacker.unpack(payload[:size] if len(payload) >= size else payload + bytes(size - len(payload)))
-        args = [values[i] if n == 1 or isinstance(values[i], bytes) else list(values[i:i + n]) for i, n in _SLICES[kind.id]]
-        args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
-        message = kind(*args)
-        message._signed = True
-        message._link_id = frame[-13]
-        message._msgbuf = bytearray(frame)
-        message._payload = message._msgbuf[6:end]
-        message._crc = int.from_bytes(frame[end:end + 2], "little")
-        message._header = mav.MAVLink_header(kind.id, incompat, frame[3], length, frame[4], frame[5], frame[6])
+        msgbuf = bytearray(frame)
+        header = object.__new__(mav.MAVLink_header)
+        header.__dict__.update(mlen=length, seq=frame[4], srcSystem=frame[5], srcComponent=frame[6], msgId=kind.id,
+                               incompat_flags=incompat, compat_flags=frame[3])
+        message = object.__new__(kind)
+        attrs = message.__dict__
+        attrs.update(_BOOKKEEPING[kind.id])
+        attrs.update(_header=header, _payload=msgbuf[6:end], _msgbuf=msgbuf, _crc=int.from_bytes(frame[end:end + 2], "little"),
+                     _signed=True, _link_id=frame[-13])
+        for name, i, n, chars in _SLICES[kind.id]:
+            attrs[name] = values[i].rstrip(b"\x00") if chars else values[i] if n == 1 else list(values[i:i + n])
         return message

@@ -118,6 +118,9 @@ def test_decoded_messages_are_pymavlinks() -> None:
         theirs = ref.decode(bytearray(frame))
         assert type(ours) is type(theirs) and ours == theirs
         assert ours.to_dict() == theirs.to_dict()
+        assert {k: v for k, v in vars(ours).items() if k != "_header"} == \
+               {k: v for k, v in vars(theirs).items() if k != "_header"}
+        assert vars(ours.get_header()) == vars(theirs.get_header())
         assert (ours.get_seq(), ours.get_srcSystem(), ours.get_srcComponent(), ours.get_signed(), ours.get_link_id(),
                 ours.get_crc(), ours.get_msgbuf(), ours.get_payload()) == \
                (theirs.get_seq(), theirs.get_srcSystem(), theirs.get_srcComponent(), theirs.get_signed(),
