@@ -955,13 +955,19 @@ def decode_reply(frame: Frame, firmware: Firmware = FIRMWARE_NEWEST) -> Reply | 
     """
     if frame.is_remote:
         return None
-    entry = _REPLY_DECODERS.get(frame.arbitration_id & CMD_ID_MASK)
+    return decode_reply_data(frame.arbitration_id, frame.data, firmware)
+
+
+def decode_reply_data(arbitration_id: int, data: bytes | bytearray, firmware: Firmware = FIRMWARE_NEWEST) -> Reply | None:
+    """``decode_reply`` of a data frame given as its identifier and bytes (at most 8, the caller's
+    check): the driver's per-frame path, which has no use for a ``Frame`` in between."""
+    entry = _REPLY_DECODERS.get(arbitration_id & CMD_ID_MASK)
     if entry is None:
         return None
     cmd, decode = entry
     if cmd in _INTRODUCED and not supports(cmd, firmware):
         return None
-    return decode(frame.data, firmware)  # type: ignore[no-any-return]
+    return decode(data, firmware)  # type: ignore[no-any-return]
 
 
 # ---------------------------------------------------------------------- bus arithmetic

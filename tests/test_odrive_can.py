@@ -239,6 +239,7 @@ def test_every_reply_bytes_and_round_trip(reply: oc.Reply, data: str) -> None:
     assert frame.arbitration_id == 4 << 5 | reply.CMD
     assert frame.data == hexbytes(data)
     assert oc.decode_reply(frame, FW_056) == reply
+    assert oc.decode_reply_data(frame.arbitration_id, bytearray(frame.data), FW_056) == reply  # the driver's path
 
 
 # ------------------------------------------------------------------ firmware-dependent shapes

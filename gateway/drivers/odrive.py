@@ -434,11 +434,12 @@ class OdriveAxes(MotorAxes):
             self._events.append(self.fault(self._channel, "bus_error_frame", f"error frame 0x{msg.arbitration_id:X}"))
             return
         ax = self._by_node.get(msg.arbitration_id >> oc.CMD_ID_BITS)
-        if msg.is_extended_id or msg.is_remote_frame or ax is None or msg.arbitration_id > oc.STANDARD_ID_MAX:
+        if msg.is_extended_id or msg.is_remote_frame or ax is None or msg.arbitration_id > oc.STANDARD_ID_MAX \
+                or len(msg.data) > oc.FRAME_LEN:
             self._ignored += 1
             return
         try:
-            reply = oc.decode_reply(from_message(msg), self._fw)
+            reply = oc.decode_reply_data(msg.arbitration_id, msg.data, self._fw)
         except ValueError:
             reply = None
         if reply is None:
