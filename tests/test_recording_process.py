@@ -214,6 +214,7 @@ def test_an_earlier_recording_becomes_a_part_and_only_a_resume_warns(tmp_path, c
     capfd.readouterr()
     again = FolderRecorder(session, study_path=PAPER)
     feed(again, 8, start=40)
+    again.on_session_end("completed")  # an ended session's parts are merged when it closes
     again.close()
     db.close()
     err = capfd.readouterr().err

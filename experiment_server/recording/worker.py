@@ -11,8 +11,10 @@ flush, at least once a second), `synced` (an answer to a sync), `closed` (the fi
 Before the new MCAP is opened, an earlier run's recording in the folder is moved into
 `parts/`: a complete file as `session.partN.mcap`; a killed writer's file (no footer) as
 `session.partN.killed.mcap`, salvaged into `session.partN.mcap` by a separate process
-(`--salvage`) so a long file does not hold up recording. When the session is closed, the
-parts and the new file are merged back into one `session.mcap` and the .rrd rebuilt from it.
+(`--salvage`) so a long file does not hold up recording. When the recording of a session that
+has ended is closed, the parts and the new file are merged back into one `session.mcap` and the
+.rrd rebuilt from it (a run stopped before the end keeps its parts for the run that ends it, so
+stopping the server is quick).
 
 SIGINT is ignored (a Ctrl-C at the console is the server's to handle, and the server closes
 the recorder); SIGTERM is taken as "the server is going": drain, close, exit.
@@ -264,6 +266,12 @@ class Worker:
         log.error("recorder: a frame of unknown kind %r; ignored", frame[:1])
         return None
 
+    @property
+    def ended(self) -> bool:
+        """The session ended (completed or ended early): its parts are merged when the recording closes.
+        A session that stops before its end (paused, Ctrl-C) keeps them until the run that ends it."""
+        return self.manifest_fields.get("status") is not None
+
     def control(self, op: dict[str, Any]) -> bool:
         """Apply a control op; True when it closes the recording."""
         kind = op.get("op")
@@ -322,14 +330,14 @@ class Worker:
             wait_ms = max(0, (next_flush - time.monotonic_ns()) // 1_000_000)
             ready = dict(poller.poll(max(1, wait_ms)))
             if self.pull in ready and self.drain(DRAIN_BATCH):
-                self.finish(closed_by="server", merge=True)
+                self.finish(closed_by="server", merge=self.ended)
                 return
             if stdin in ready and not os.read(stdin, 4096) or self.stopping:
                 # The server is gone (its end of our stdin closed) or we are told to stop: what it
                 # handed over is queued in this process already; take it all and close the files.
                 while self.pull.poll(50, zmq.POLLIN):
                     if self.drain():
-                        self.finish(closed_by="server", merge=True)
+                        self.finish(closed_by="server", merge=self.ended)
                         return
                 self.finish(closed_by="server gone" if not self.stopping else "SIGTERM", merge=False)
                 return
