@@ -85,6 +85,7 @@ from gateway.supervisor import (
     Verdict,
 )
 from protocols.poses import pose_in_frame
+from protocols.records import fast_init
 from protocols.timebase import Timebase
 
 __all__ = ["Devices", "GatewayLoop", "LoopConfig", "MracMode", "Pacer", "Pacing", "RealClock", "RunStats", "SimClock",
@@ -163,7 +164,8 @@ class LoopConfig:
             raise ConfigError("loop.link_trackers: one tracker per link between joints")
 
 
-@dataclass(frozen=True)
+@fast_init
+@dataclass(frozen=True, slots=True)
 class Estimate:
     """What the loop believes this tick (world frame unless noted); None = not known now."""
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 from gateway.kinematics.frames import Twist2D
+from protocols.records import fast_init
 
 __all__ = [
     "ActuatorCommand",
@@ -138,6 +139,7 @@ class FaultCode(StrEnum):
     OPERATOR_ESTOP = "operator_estop"
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Fault:
     code: FaultCode
@@ -147,6 +149,7 @@ class Fault:
         return f"{self.code.value}: {self.detail}"
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SupervisorLimits:
     """Hard caps and watchdog deadlines. Times in seconds, the paper's units elsewhere."""
@@ -198,6 +201,7 @@ class SupervisorLimits:
         return self.deadman_timeout_s + 1.0 / rate_hz
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class AxisHealth:
     """One ODrive axis as the CAN driver last heard it."""
@@ -210,6 +214,7 @@ class AxisHealth:
     watchdog_only: bool = False  # the only error is WATCHDOG_TIMER_EXPIRED (the driver clears it on enable)
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Health:
     """Everything the supervisor judges on one tick, read from the drivers into plain values.
@@ -231,6 +236,7 @@ class Health:
     pressure_stamp_ns: int | None = None
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ActuatorCommand:
     """What the loop wants sent (candidate) or what the supervisor allows (decision)."""
@@ -239,6 +245,7 @@ class ActuatorCommand:
     pressures_kpa: tuple[tuple[float, ...], ...] = ()
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Readiness:
     """Facts the gateway knows and the supervisor's guards need."""
@@ -247,6 +254,7 @@ class Readiness:
     zeroed: bool = False
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Transition:
     at_ns: int
@@ -256,6 +264,7 @@ class Transition:
     reasons: tuple[str, ...]
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Verdict:
     """The answer to one operator command (becomes a gateway_ack)."""
@@ -267,6 +276,7 @@ class Verdict:
     clear_axis_errors: bool = False
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Decision:
     """The output of one tick: the command actually to send and why the base may not move."""

@@ -22,6 +22,8 @@ import struct
 from dataclasses import dataclass
 from enum import IntEnum
 
+from protocols.records import fast_init
+
 RDT_PORT = 49152
 RDT_HEADER = 0x1234
 REQUEST_LEN = 8
@@ -82,6 +84,7 @@ def decode_request(data: bytes) -> tuple[RdtCommand, int]:
         raise ValueError(f"unknown RDT command 0x{command:04X}") from None
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class RdtRecord:
     """One RDT record as sent: sequence numbers, status word and raw counts."""
@@ -107,6 +110,7 @@ def decode_record(data: bytes) -> RdtRecord:
     return RdtRecord(rdt_seq, ft_seq, status, tuple(counts))  # type: ignore[arg-type]
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Calibration:
     """Counts per unit of one calibration, plus its units (``cfgcpf``, ``cfgcpt``, ``scfgfu``, ``scfgtu``)."""
@@ -145,6 +149,7 @@ class Calibration:
         return raw  # type: ignore[return-value]
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SequenceVerdict:
     accept: bool

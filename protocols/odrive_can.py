@@ -42,10 +42,12 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from enum import IntEnum, IntFlag
-from collections.abc import Callable
 from typing import Any, ClassVar, NamedTuple, Union
+
+from protocols.records import fast_init
 
 NODE_ID_MAX = 0x3F
 CMD_ID_BITS = 5
@@ -271,6 +273,7 @@ def supports(cmd: CmdId, firmware: Firmware) -> bool:
 # ----------------------------------------------------------------------------- frames
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Frame:
     """One standard-ID CAN frame, independent of any CAN library.
@@ -378,23 +381,27 @@ _U8 = struct.Struct("<B")
 # exactly the types the driver sent.
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Estop:
     CMD: ClassVar[CmdId] = CmdId.ESTOP
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetAxisNodeId:
     CMD: ClassVar[CmdId] = CmdId.SET_AXIS_NODE_ID
     node_id: int
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetAxisState:
     CMD: ClassVar[CmdId] = CmdId.SET_AXIS_STATE
     requested_state: AxisState
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetControllerMode:
     CMD: ClassVar[CmdId] = CmdId.SET_CONTROLLER_MODE
@@ -402,6 +409,7 @@ class SetControllerMode:
     input_mode: InputMode
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetInputPos:
     """Position setpoint [turn]; feed-forwards travel as int16 × 0.001."""
@@ -412,6 +420,7 @@ class SetInputPos:
     torque_ff: float = 0.0  # Nm
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetInputVel:
     CMD: ClassVar[CmdId] = CmdId.SET_INPUT_VEL
@@ -419,12 +428,14 @@ class SetInputVel:
     input_torque_ff: float = 0.0  # Nm
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetInputTorque:
     CMD: ClassVar[CmdId] = CmdId.SET_INPUT_TORQUE
     input_torque: float  # Nm
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetLimits:
     """0x00F from 0.5.2 on: velocity limit [turn/s] and current limit [A]."""
@@ -434,6 +445,7 @@ class SetLimits:
     current_limit: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetVelLimit:
     """0x00F in 0.5.1: velocity limit [turn/s] only."""
@@ -442,17 +454,20 @@ class SetVelLimit:
     velocity_limit: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class StartAnticogging:
     CMD: ClassVar[CmdId] = CmdId.START_ANTICOGGING
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetTrajVelLimit:
     CMD: ClassVar[CmdId] = CmdId.SET_TRAJ_VEL_LIMIT
     traj_vel_limit: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetTrajAccelLimits:
     CMD: ClassVar[CmdId] = CmdId.SET_TRAJ_ACCEL_LIMITS
@@ -460,12 +475,14 @@ class SetTrajAccelLimits:
     traj_decel_limit: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetTrajInertia:
     CMD: ClassVar[CmdId] = CmdId.SET_TRAJ_INERTIA
     traj_inertia: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Reboot:
     """Resets the whole board (both axes), not one axis."""
@@ -473,6 +490,7 @@ class Reboot:
     CMD: ClassVar[CmdId] = CmdId.REBOOT
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ClearErrors:
     """0.5.2+ clears every error on the board (both axes); 0.5.1 cleared one axis."""
@@ -480,18 +498,21 @@ class ClearErrors:
     CMD: ClassVar[CmdId] = CmdId.CLEAR_ERRORS
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetLinearCount:
     CMD: ClassVar[CmdId] = CmdId.SET_LINEAR_COUNT
     position: int  # counts
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetPosGain:
     CMD: ClassVar[CmdId] = CmdId.SET_POS_GAIN
     pos_gain: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SetVelGains:
     CMD: ClassVar[CmdId] = CmdId.SET_VEL_GAINS
@@ -499,6 +520,7 @@ class SetVelGains:
     vel_integrator_gain: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class GetAdcVoltage:
     """Get_ADC_Voltage request: a *data* frame whose byte 0 is the GPIO number."""
@@ -507,6 +529,7 @@ class GetAdcVoltage:
     gpio: int
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Request:
     """A getter request (RTR, or a zero-length data frame from 0.5.5)."""
@@ -727,6 +750,7 @@ def _state(raw: int) -> AxisState | int:
         return raw
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
     """Cyclic status (default every 100 ms).
@@ -744,6 +768,7 @@ class Heartbeat:
     trajectory_done: bool | None = None
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class EncoderEstimates:
     """Cyclic (default every 10 ms) or on request: position [turn], velocity [turn/s]."""
@@ -753,30 +778,35 @@ class EncoderEstimates:
     vel_estimate: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class MotorErrorReply:
     CMD: ClassVar[CmdId] = CmdId.GET_MOTOR_ERROR
     motor_error: MotorError
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class EncoderErrorReply:
     CMD: ClassVar[CmdId] = CmdId.GET_ENCODER_ERROR
     encoder_error: EncoderError
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SensorlessErrorReply:
     CMD: ClassVar[CmdId] = CmdId.GET_SENSORLESS_ERROR
     sensorless_error: int
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ControllerErrorReply:
     CMD: ClassVar[CmdId] = CmdId.GET_CONTROLLER_ERROR
     controller_error: ControllerError
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class EncoderCount:
     CMD: ClassVar[CmdId] = CmdId.GET_ENCODER_COUNT
@@ -784,6 +814,7 @@ class EncoderCount:
     count_in_cpr: int
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Iq:
     CMD: ClassVar[CmdId] = CmdId.GET_IQ
@@ -791,6 +822,7 @@ class Iq:
     iq_measured: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SensorlessEstimates:
     CMD: ClassVar[CmdId] = CmdId.GET_SENSORLESS_ESTIMATES
@@ -798,6 +830,7 @@ class SensorlessEstimates:
     vel_estimate: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class BusVoltageCurrent:
     """0x017 reply in 0.5.6 (board level: either node of the board answers)."""
@@ -807,6 +840,7 @@ class BusVoltageCurrent:
     bus_current: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class VbusVoltage:
     """0x017 reply before 0.5.6 (Get_Vbus_Voltage)."""
@@ -815,6 +849,7 @@ class VbusVoltage:
     bus_voltage: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class AdcVoltage:
     CMD: ClassVar[CmdId] = CmdId.GET_ADC_VOLTAGE

@@ -36,6 +36,7 @@ from types import TracebackType
 from typing import ClassVar
 
 from gateway.kinematics.frames import Pose
+from protocols.records import fast_init
 
 Clock = Callable[[], int]
 
@@ -110,6 +111,7 @@ class Lifecycle(str, enum.Enum):
     ENABLED = "enabled"
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Fault:
     """Something a device did wrong, with enough to log and to decide on.
@@ -126,6 +128,7 @@ class Fault:
     t_ns: int
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Status:
     """Outcome of a lifecycle call: ``ok`` and the faults that explain a refusal."""
@@ -259,6 +262,7 @@ class Driver(ABC):
 # ------------------------------------------------------------------------------- motors
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class AxisSetpoint:
     """What one motor axis is told: ``vel`` [turn/s] for a velocity-mode axis, or
@@ -271,6 +275,7 @@ class AxisSetpoint:
     pos: float | None = None
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class AxisFeedback:
     """Latest state of one axis; times are the gateway clock at receipt (0 = never)."""
@@ -286,6 +291,7 @@ class AxisFeedback:
     detail_errors: Mapping[str, int] = field(default_factory=dict)  # e.g. {"motor": 0x8}
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class BusStats:
     rx_frames: int = 0
@@ -294,6 +300,7 @@ class BusStats:
     ignored_frames: int = 0  # extended, unknown node, undecodable
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class AxesReading:
     t_ns: int
@@ -307,6 +314,7 @@ class AxesReading:
         return not self.faults
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class AxesWrite:
     """What ``write`` actually did: ``sent`` is False when rate limiting held the
@@ -349,6 +357,7 @@ class MotorAxes(Driver):
 # ------------------------------------------------------------------------------ pressure
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class JointPressure:
     """One joint's pressure board as last reported (Pa gauge, valve in −400…400)."""
@@ -362,6 +371,7 @@ class JointPressure:
     t_ns: int  # gateway clock at receipt, 0 = never
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class LinkStats:
     """Counts of a message link: what was taken and every reason something was not."""
@@ -387,6 +397,7 @@ class LinkStats:
         )
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class PressureReading:
     t_ns: int
@@ -400,6 +411,7 @@ class PressureReading:
         return not self.faults
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class PressureWrite:
     t_ns: int
@@ -429,6 +441,7 @@ class PressureLink(Driver):
 # ---------------------------------------------------------------------------- force/torque
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class WrenchReading:
     """Newest wrench of one sensor: (Fx, Fy, Fz) N, (Tx, Ty, Tz) N·m, sensor frame."""
@@ -463,6 +476,7 @@ class ForceTorqueSensor(Driver):
 # ---------------------------------------------------------------------------------- poses
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class TrackedPose:
     """T_world_tracker (z up, x forward, y left; quaternion x, y, z, w) and when it was taken."""
@@ -471,6 +485,7 @@ class TrackedPose:
     t_ns: int  # gateway clock
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class PoseReading:
     t_ns: int

@@ -19,6 +19,8 @@ from enum import Enum
 
 import numpy as np
 
+from protocols.records import fast_init
+
 __all__ = [
     "Pose",
     "ReferencePoint",
@@ -339,6 +341,7 @@ def _init(pose: Pose, p: Vec3, q: Quat) -> None:
     _set_q(pose, q)
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Twist2D:
     """Planar base twist in the mobile-base frame mb: v_x, v_y (m/s), omega (rad/s)."""

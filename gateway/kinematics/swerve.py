@@ -46,6 +46,7 @@ import numpy as np
 
 from gateway.config import ModuleGeometry, SwerveGeometry, WrapStrategy
 from gateway.kinematics.frames import Twist2D, wrap_angle
+from protocols.records import fast_init
 
 __all__ = [
     "ModuleCommand",
@@ -66,6 +67,7 @@ __all__ = [
 _ANGLE_EPS = 1e-9
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ModuleCommand:
     """One module's command: steering angle (unwrapped rad), its rate (rad/s), wheel speed (m/s)."""
@@ -76,6 +78,7 @@ class ModuleCommand:
     target_angle: float  # where the steering is heading (unwrapped rad)
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class SwerveCommand:
     """All modules for one tick; ``holding`` is True while REORIENT keeps the base stopped."""
@@ -85,6 +88,7 @@ class SwerveCommand:
     scale: float  # desaturation factor applied, <= 1
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class OdriveSetpoint:
     """What one module's two ODrive axes are sent."""
