@@ -317,6 +317,7 @@ def detect_faults(health: Health, limits: SupervisorLimits, now_ns: int, state: 
             detail = f"tracker {name} never seen" if stamp is None else \
                 f"tracker {name} {age:.3f} s old (> {limits.pose_timeout_s:.3f} s)"
             faults.append(Fault(FaultCode.STALE_POSE, detail))
+    running = state is State.RUNNING
     for axis in health.axes:
         # An idle axis whose watchdog expired (the gateway was late, or just started) is no hazard
         # before the drives are enabled, and the driver's enable clears exactly that (or fails,
@@ -329,7 +330,7 @@ def detect_faults(health: Health, limits: SupervisorLimits, now_ns: int, state: 
             detail = f"axis {axis.name} never sent a heartbeat" if axis.heartbeat_ns is None else \
                 f"axis {axis.name} heartbeat {age:.3f} s old (> {limits.odrive_heartbeat_timeout_s:.3f} s)"
             faults.append(Fault(FaultCode.ODRIVE_HEARTBEAT, detail))
-        elif state is State.RUNNING and not axis.closed_loop and not axis.axis_error:
+        elif running and not axis.closed_loop and not axis.axis_error:
             faults.append(Fault(FaultCode.ODRIVE_STATE, f"axis {axis.name} left closed-loop control"))
     faults += [Fault(FaultCode.CAN_BUS, e) for e in health.can_errors]
     faults += [Fault(FaultCode.DRIVER, e) for e in health.driver_faults]

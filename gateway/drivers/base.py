@@ -111,6 +111,9 @@ class Lifecycle(str, enum.Enum):
     ENABLED = "enabled"
 
 
+_CLOSED = Lifecycle.CLOSED  # checked on every read and write; a member lookup on the class is slow in 3.11
+
+
 @fast_init
 @dataclass(frozen=True, slots=True)
 class Fault:
@@ -237,7 +240,7 @@ class Driver(ABC):
         self.close()
 
     def _require_connected(self, action: str) -> None:
-        if self._lifecycle is Lifecycle.CLOSED:
+        if self._lifecycle is _CLOSED:
             raise NotConnectedError(
                 f"{type(self).__name__}.{action}() needs a link: call connect() first"
             )

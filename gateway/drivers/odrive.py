@@ -64,6 +64,7 @@ _INPUT = {
 #: Frames drained per read() at most, so a babbling bus cannot stall a tick.
 _MAX_DRAIN = 4096
 _STOPPED = AxisSetpoint()
+_CLOSED_LOOP = int(AxisState.CLOSED_LOOP_CONTROL)  # a module constant: enum member lookups are slow in 3.11
 _NO_DETAILS: Mapping[str, int] = MappingProxyType({})
 
 
@@ -162,12 +163,13 @@ class OdriveAxes(MotorAxes):
         faults = self._events
         self._events = []
         axes = {}
+        enabled = self._lifecycle is Lifecycle.ENABLED
         for name, ax in self._axes.items():
             axes[name] = AxisFeedback(
                 name, ax.node, ax.state, ax.axis_error, ax.pos, ax.vel,
                 ax.heartbeat_t_ns, ax.encoder_t_ns, dict(ax.details) if ax.details else _NO_DETAILS,
             )
-            faults.extend(self._axis_faults(ax, now))
+            faults.extend(self._axis_faults(ax, now, enabled))
         stats = BusStats(self._rx, self._tx, self._tx_errors, self._ignored)
         return AxesReading(now, self.lifecycle, axes, tuple(faults), stats)
 
@@ -483,7 +485,7 @@ class OdriveAxes(MotorAxes):
         ax.requested_details |= new
         self._send_all([oc.encode(ax.cfg.node_id, oc.Request(c, remote=remote), self._fw) for c in sorted(new)])
 
-    def _axis_faults(self, ax: _Axis, now: int) -> list[Fault]:
+    def _axis_faults(self, ax: _Axis, now: int, enabled: bool) -> list[Fault]:
         cfg = self._cfg
         if not ax.heartbeat_t_ns or now - ax.heartbeat_t_ns > self._heartbeat_timeout_ns:
             age = "never" if not ax.heartbeat_t_ns else f"{(now - ax.heartbeat_t_ns) / 1e9:.3f} s ago"
@@ -496,7 +498,7 @@ class OdriveAxes(MotorAxes):
             code = "watchdog" if err == AxisError.WATCHDOG_TIMER_EXPIRED else "axis_error"
             extra = "".join(f", {k} error {_detail_names(k, v)}" for k, v in ax.details.items() if k != "bus_voltage_mv")
             faults.append(self.fault(ax.source, code, f"axis error {_names(err)}{extra}"))
-        elif self.lifecycle is Lifecycle.ENABLED and ax.state != AxisState.CLOSED_LOOP_CONTROL:
+        elif enabled and ax.state != _CLOSED_LOOP:
             faults.append(self.fault(ax.source, "not_closed_loop", f"state {_state_name(ax.state)} while enabled"))
         return faults
 

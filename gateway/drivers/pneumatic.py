@@ -174,6 +174,7 @@ class MavlinkPressureLink(PressureLink):
         self._events = []
         joints = {}
         limit_ns = int(self._cfg.state_timeout_s * 1e9)
+        enabled = self._lifecycle is Lifecycle.ENABLED
         for joint in self._joints.values():
             st = joint.state
             if st is None:
@@ -186,7 +187,7 @@ class MavlinkPressureLink(PressureLink):
                 faults.append(self.fault(joint.name, "link_lost", f"last PRESSURE_STATE {age}"))
             elif st is not None and st.fault_flags:
                 faults.append(self.fault(joint.name, "controller_fault", pn.fault_names(st.fault_flags)))
-            if self.lifecycle is Lifecycle.ENABLED and st is not None and st.mode != pn.PNEU_MODE_TRACK:
+            if enabled and st is not None and st.mode != pn.PNEU_MODE_TRACK:
                 faults.append(self.fault(joint.name, "not_tracking", f"board mode {st.mode} while enabled"))
         rejected = self.codec.stats.rejected
         if rejected > self._reported_rejects:
@@ -203,6 +204,7 @@ class MavlinkPressureLink(PressureLink):
         now = self.now()
         faults: list[Fault] = []
         clamped: list[str] = []
+        enabled = self._lifecycle is Lifecycle.ENABLED
         for name, values in pressures.items():
             joint = self._joints.get(name)
             if joint is None:
@@ -215,13 +217,13 @@ class MavlinkPressureLink(PressureLink):
             if not all(map(math.isfinite, values)):
                 faults.append(self.fault(name, "non_finite_command", f"{values}; last setpoint kept"))
                 continue
-            if self.lifecycle is Lifecycle.ENABLED:
+            if enabled:
                 joint.setpoint, changed = self._clamp(values)
                 if changed:
                     clamped.append(name)
         commanded = {j.name: j.setpoint for j in self._joints.values()}
         sent = False
-        if self.lifecycle is Lifecycle.ENABLED and self._due(now):
+        if enabled and self._due(now):
             faults += self._send_commands(pn.PNEU_MODE_TRACK)
             sent = True
         return PressureWrite(now, sent, commanded, tuple(clamped), tuple(faults))
