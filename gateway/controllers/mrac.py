@@ -254,7 +254,10 @@ class JointMrac:
         return MracOutput(tuple(tau), pressures, tuple(q_d), self._mode, self.steady)
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _coordinates(values: np.ndarray | Sequence[float], n: int) -> list[float] | None:
     """n floats from a vector of shape (n,), else None."""
-    a = values if type(values) is np.ndarray and values.dtype == np.float64 else np.asarray(values, dtype=float)
+    a = values if type(values) is np.ndarray and values.dtype is _F64 else np.asarray(values, dtype=float)
     return a.tolist() if a.shape == (n,) else None
