@@ -22,6 +22,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
+from operator import sub
 
 from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, Status
 from gateway.drivers.config import NetFtConfig
@@ -60,6 +61,7 @@ class NetFtSimulator(SimulatedDevice):
         self._host, self._port = host, port
         self._clock = clock
         self._sock: socket.socket | None = None
+        self._readable = select.poll()
         super().__init__()
         self._paused = threading.Event()
         self._lock = threading.Lock()
@@ -82,6 +84,8 @@ class NetFtSimulator(SimulatedDevice):
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((self._host, self._port))
         self._sock.setblocking(False)
+        self._readable = select.poll()  # asking is cheaper than a recvfrom that fails
+        self._readable.register(self._sock, select.POLLIN)
         self._next_ns = self._clock()
         self._launch(threaded, "netft-sim")
         return self
@@ -109,8 +113,8 @@ class NetFtSimulator(SimulatedDevice):
             return self._client is not None
 
     def _counts(self, t_ns: int) -> tuple[int, ...]:
-        raw = self.calibration.to_counts(tuple(float(v) for v in self.wrench_source(t_ns)))
-        return tuple(r - b for r, b in zip(raw, self._bias))
+        raw = self.calibration.to_counts(tuple(map(float, self.wrench_source(t_ns))))
+        return tuple(map(sub, raw, self._bias))
 
     def step_to(self, now: int) -> None:
         """One pass at time ``now``: answer requests, send a record if one is due."""
@@ -151,6 +155,8 @@ class NetFtSimulator(SimulatedDevice):
             self.step_to(self._clock())
 
     def _handle_requests(self, sock: socket.socket) -> None:
+        if not self._readable.poll(0):
+            return
         while True:
             try:
                 data, addr = sock.recvfrom(2048)

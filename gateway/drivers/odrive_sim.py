@@ -33,6 +33,7 @@ By default a thread runs the nodes on the real clock; ``start(threaded=False)`` 
 from __future__ import annotations
 
 import queue
+import struct
 import threading
 import time
 from collections.abc import Iterable
@@ -47,6 +48,8 @@ from gateway.drivers.odrive import OdriveAxes, from_message
 from protocols import odrive_can as oc
 from protocols.odrive_can import AxisError, AxisState, ControlMode, Firmware, InputMode
 
+_POS_VEL = struct.Struct("<dd")
+_UNDECODABLE = object()  # a frame too short for its command: ignored, as the firmware does
 COUNTS_PER_TURN = 8192  # a CUI AMT102-style encoder at its default CPR
 CALIBRATION_S = 0.2  # how long a requested calibration state lasts before IDLE
 BUS_VOLTAGE = 24.0
@@ -97,8 +100,13 @@ class SimulatorBus(VirtualBus):
     def pending(self) -> list[can.Message]:
         self._check_if_open()
         rx = self.queue
-        n = rx.qsize()  # only this end takes from its queue: all n are there
-        return [rx.get_nowait() for _ in range(n)] if n else []
+        if rx.maxsize:  # a bounded queue: take them one by one, so blocked senders are woken
+            n = rx.qsize()  # only this end takes from its queue: all n are there
+            return [rx.get_nowait() for _ in range(n)]
+        with rx.mutex:  # unbounded (this bus's default): nobody waits to put, empty it at once
+            frames = list(rx.queue)
+            rx.queue.clear()
+        return frames
 
 
 @dataclass(frozen=True)
@@ -196,6 +204,8 @@ class OdriveSimulator(SimulatedDevice):
         self._last_step_ns = 0
         self._next_due_ns = 0  # the earliest cyclic frame of any node
         self._touched = False  # a test hook changed a node since the last pass
+        self._last_decoded: dict[int, tuple[tuple[bytes, bool, int, Firmware], object]] = {}  # arbitration ID -> (frame, command)
+        self._last_encoder: dict[int, tuple[tuple[bytes, Firmware], oc.Frame]] = {}  # node -> ((pos, vel), frame)
 
     @classmethod
     def from_config(cls, config: OdriveConfig, channel: str | None = None, **kwargs) -> OdriveSimulator:
@@ -320,9 +330,17 @@ class OdriveSimulator(SimulatedDevice):
             if self._enc_ns and now >= node.next_encoder_ns:
                 node.next_encoder_ns = _next(node.next_encoder_ns, self._enc_ns, now)
                 if node.powered:
-                    frames.append(oc.encode_reply(node.node_id, oc.EncoderEstimates(node.pos, node.vel), self.firmware))
+                    frames.append(self._encoder_frame(node))
         self._update_next_due()
         return frames
+
+    def _encoder_frame(self, node: _Node) -> oc.Frame:
+        """Get_Encoder_Estimates of a node; the last frame is reused while the axis has not moved."""
+        key = (_POS_VEL.pack(node.pos, node.vel), self.firmware)  # the bits: -0.0 is sent as -0.0
+        last = self._last_encoder.get(node.node_id)
+        if last is None or last[0] != key:
+            last = self._last_encoder[node.node_id] = (key, oc.encode_reply(node.node_id, oc.EncoderEstimates(node.pos, node.vel), self.firmware))
+        return last[1]
 
     def _update_next_due(self) -> None:
         """The earliest cyclic frame of any node: before it, a pass has nothing to send."""
@@ -387,11 +405,21 @@ class OdriveSimulator(SimulatedDevice):
             return []
         node.last_feed_ns = now  # do_command(): every frame for the axis feeds the watchdog
         node.frames_received += 1
-        try:
-            command = oc.decode_command(from_message(msg), self.firmware)
-        except ValueError:
+        # A setpoint is often the same as the last one for its ID (an axis held still): decoding
+        # is a pure function of the frame, so the last result per ID is kept and reused.
+        key = (bytes(msg.data), msg.is_remote_frame, msg.dlc, self.firmware)
+        last = self._last_decoded.get(msg.arbitration_id)
+        if last is not None and last[0] == key:
+            command = last[1]
+        else:
+            try:
+                command = oc.decode_command(from_message(msg), self.firmware)
+            except ValueError:
+                command = _UNDECODABLE
+            self._last_decoded[msg.arbitration_id] = (key, command)
+        if command is _UNDECODABLE:
             return []
-        return self._apply(node, command, now)
+        return self._apply(node, command, now)  # type: ignore[arg-type]
 
     def _apply(self, node: _Node, command: oc.Command | None, now: int) -> list[oc.Frame]:
         fw = self.firmware

@@ -72,6 +72,7 @@ class PressureControllerSim(SimulatedDevice):
         super().__init__()
         self._paused = threading.Event()
         self._sock: socket.socket | None = None
+        self._readable = select.poll()
         self._state_ns = int(1e9 / self.sim.state_rate_hz)
         self._last_ns = self._next_state_ns = self._next_hb_ns = 0
 
@@ -87,6 +88,8 @@ class PressureControllerSim(SimulatedDevice):
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((self._host, self._port))
         self._sock.setblocking(False)
+        self._readable = select.poll()  # asking is cheaper than a recvfrom that fails
+        self._readable.register(self._sock, select.POLLIN)
         now = self._clock()
         self._last_ns = self._next_state_ns = self._next_hb_ns = now
         self._launch(threaded, "pressure-sim")
@@ -169,6 +172,8 @@ class PressureControllerSim(SimulatedDevice):
     def _receive(self, sock: socket.socket) -> int:
         """Take every datagram waiting; how many there were."""
         count = 0
+        if not self._readable.poll(0):
+            return count
         while True:
             try:
                 data, addr = sock.recvfrom(4096)

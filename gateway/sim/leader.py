@@ -172,5 +172,5 @@ class SimulatedLeader:
             a = math.exp(-dt / p.noise_tau_s)
             decay = self._noise_decay = (dt, a, p.noise_n * math.sqrt(1.0 - a * a))
         _, a, scale = decay
-        n0, n1 = self._rng.normal(size=2)
-        self._noise = (a * self._noise[0] + scale * float(n0), a * self._noise[1] + scale * float(n1))
+        n0, n1 = self._rng.normal(size=2).tolist()
+        self._noise = (a * self._noise[0] + scale * n0, a * self._noise[1] + scale * n1)

@@ -87,7 +87,7 @@ def _compose(a: Frame, b: Frame) -> Frame:
     return _mm(ra, rb), (pa[0] + q[0], pa[1] + q[1], pa[2] + q[2])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class PlantState:
     """Everything a simulated sensor could read, at one instant (world frame unless noted)."""
 
