@@ -125,26 +125,26 @@ def one_run(sim_seconds: float, rate: float, seed: int) -> dict[str, Any]:
     # The tick's compute: timed from the world's step to the tick's end via the in_tick flag.
     tick = loop.tick
 
-    cpu = {"ns": 0}
+    cpu = {"start": 0}
 
     def timed_tick(now_ns: int, dt: float) -> TickResult:
         timer.in_tick = True
-        c0 = time.thread_time_ns()
+        cpu["start"] = time.thread_time_ns()
         try:
             return tick(now_ns, dt)
         finally:
-            cpu["ns"] = time.thread_time_ns() - c0
             timer.in_tick = False
 
     loop.tick = timed_tick  # type: ignore[method-assign]
     rows: list[tuple[int, int, int, int, dict[str, int]]] = []  # (compute, cpu, state_payload, reference, phases)
 
-    def listener(r: TickResult) -> None:
+    def listener(r: TickResult) -> None:  # runs at the end of the tick, after compute_ns was taken
+        cpu_ns = time.thread_time_ns() - cpu["start"]
         t0 = time.perf_counter_ns()
         loop.state_payload(r.decision, r.estimate, r.health, r.t_ns, r.setpoints)
         payload_ns = time.perf_counter_ns() - t0
         if r.decision.state.value == "RUNNING":
-            rows.append((r.compute_ns, cpu["ns"], payload_ns, _time_reference(), dict(timer.current)))
+            rows.append((r.compute_ns, cpu_ns, payload_ns, _time_reference(), dict(timer.current)))
         timer.current.clear()
 
     loop.listeners.append(listener)
