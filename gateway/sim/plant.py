@@ -128,7 +128,7 @@ class PlanarPlant:
         if abs(r[2, 0]) > 1e-6 or abs(r[2, 1]) > 1e-6:
             raise ValueError("PlanarPlant needs an arm rest pose that holds the end effector level (z up)")
         self._rest_xyz = rest.xyz  # T_base_ee at rest
-        self._rest_rotation = Pose((0.0, 0.0, 0.0), rest.xyzw)
+        self._rest_q = rest.xyzw
         self._rest_yaw = rest.yaw
         self._r_ec = (float(params.cmo.ee_to_centre.position[0]), float(params.cmo.ee_to_centre.position[1]))
         self._r_eh = (float(params.cmo.ee_to_handles.position[0]), float(params.cmo.ee_to_handles.position[1]))
@@ -245,7 +245,12 @@ class PlanarPlant:
         base = Pose.from_xy_yaw(self._xb, self._yb, self._psib)
         ex, ey = self._ee_xy()
         d_yaw = wrap_angle(self._psic - self._psib - self._rest_yaw)
-        ee = Pose.from_xy_yaw(ex, ey, self._psib + d_yaw, z=self._rest_xyz[2]) * self._rest_rotation
+        # The end effector: the rest orientation turned about z by the base's heading and the arm's yaw.
+        half = (self._psib + d_yaw) / 2.0
+        sz, cz = math.sin(half), math.cos(half)
+        rx, ry, rz, rw = self._rest_q
+        ee_q = (cz * rx - sz * ry, cz * ry + sz * rx, cz * rz + sz * rw, cz * rw - sz * rz)  # (0, 0, sz, cz) ⊗ rest
+        ee = Pose((ex, ey, self._rest_xyz[2]), ee_q)
         cmo = ee * self._p.cmo.ee_to_centre
         ax, ay = self._anchor()
         dx, dy = _rot(-self._psib, ex - ax, ey - ay)
@@ -446,8 +451,9 @@ class _ArmChain:
         Minimum-norm Gauss-Newton: each step solves the linearised constraint for the point
         nearest the rest configuration, x <- x_rest + J^+ (r - J (x_rest - x)), with the
         analytic Jacobian (J^+ = J^T (J J^T)^-1, J has full row rank away from a singular
-        arm); warm-started from the previous solution it converges in a few steps. Roll and
-        pitch follow.
+        arm); warm-started it converges in a few steps, to a step below 1e-8 (the joint angles
+        then satisfy the minimum-norm condition ten times more closely than the earlier
+        finite-difference solver's 1e-7 left them). Roll and pitch follow.
         """
         x = list(x0)
         for _ in range(30):
@@ -467,7 +473,7 @@ class _ArmChain:
             else:
                 y0, y1, y2, y3 = y
                 x_new = [xr + a * y0 + b * y1 + c * y2 + d * y3 for xr, a, b, c, d in zip(x_rest, j0, j1, j2, j3)]
-            done = max(map(abs, map(sub, x_new, x))) < 1e-7 and max(map(abs, r)) < 1e-9
+            done = max(map(abs, map(sub, x_new, x))) < 1e-8 and max(map(abs, r)) < 1e-9
             x = x_new
             if done:
                 break
