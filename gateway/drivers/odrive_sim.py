@@ -44,7 +44,7 @@ from can.interfaces.virtual import VirtualBus
 
 from gateway.drivers.base import Clock, SimulatedDevice, Status
 from gateway.drivers.config import OdriveConfig
-from gateway.drivers.odrive import OdriveAxes, from_message
+from gateway.drivers.odrive import OdriveAxes, from_message, node_filters
 from protocols import odrive_can as oc
 from protocols.odrive_can import AxisError, AxisState, ControlMode, Firmware, InputMode
 
@@ -56,15 +56,15 @@ BUS_VOLTAGE = 24.0
 
 
 class SimulatorBus(VirtualBus):
-    """python-can's ``virtual`` bus, as the simulated nodes' end of the channel.
+    """python-can's ``virtual`` bus, for both ends of a simulated channel (nodes and driver).
 
-    Unchanged semantics (the same channel registry and queues; every other end of the
-    channel gets its own copy of each frame, stamped and marked received as
+    Unchanged semantics (the same channel registry and queues, filters and ``recv``; every
+    other end of the channel gets its own copy of each frame, stamped and marked received as
     ``VirtualBus.send`` does). The copy is built field by field instead of by
     ``copy.deepcopy``, which cost more than the rest of a simulated node's pass, and
     ``send_frame`` builds the copies straight from an ``odrive_can.Frame``. ``pending()``
-    takes every frame queued for this end now, as ``recv(timeout=0)`` until None would
-    (this end sets no filters).
+    takes every frame queued for this end now, as ``recv(timeout=0)`` until None would on an
+    end without filters (the simulator's).
     """
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -537,6 +537,9 @@ class SimulatedOdriveAxes(OdriveAxes):
     @property
     def channel(self) -> str:
         return self._channel
+
+    def _open_bus(self) -> can.BusABC:
+        return SimulatorBus(channel=self._channel, receive_own_messages=False, can_filters=node_filters(sorted(self._by_node)))
 
     def _connect(self) -> Status:
         self.simulator.start()

@@ -46,8 +46,8 @@ from gateway.drivers.base import Clock, SimulatedPeer, Status
 from gateway.drivers.config import HardwareConfig, NetFtConfig, OdriveConfig, PneumaticConfig
 from gateway.drivers.netft import NetFtSensor
 from gateway.drivers.netft_sim import NetFtSimulator
-from gateway.drivers.odrive import OdriveAxes, to_message
-from gateway.drivers.odrive_sim import OdriveSimulator
+from gateway.drivers.odrive import OdriveAxes, node_filters, to_message
+from gateway.drivers.odrive_sim import OdriveSimulator, SimulatorBus
 from gateway.drivers.pneumatic import MavlinkPressureLink
 from gateway.drivers.pneumatic_sim import PressureControllerSim
 from gateway.drivers.poses import SimulatedPoseSource
@@ -89,6 +89,11 @@ class LockstepOdriveAxes(OdriveAxes):
     @property
     def channel(self) -> str:
         return self._channel
+
+    def _open_bus(self) -> can.BusABC:
+        # Still python-can's virtual bus (filters, queues, recv unchanged); it only copies a frame
+        # for its receivers without deepcopy, as the simulated nodes' end does.
+        return SimulatorBus(channel=self._channel, receive_own_messages=False, can_filters=node_filters(sorted(self._by_node)))
 
     def _connect(self) -> Status:
         self.simulator.start(threaded=False)  # stepped by the world
