@@ -63,7 +63,7 @@ from gateway.drivers.base import (
     PressureReading,
     WrenchReading,
 )
-from gateway.kinematics.constant_curvature import joint_angles_from_frames
+from gateway.kinematics.constant_curvature import joint_angles_from_orientations
 from gateway.kinematics.frames import Pose, ReferencePoint, Twist2D, body_pose_from_tracker
 from gateway.kinematics.swerve import (
     SwerveDrive,
@@ -391,10 +391,10 @@ class GatewayLoop:
             # Joint j runs from the disk before it to the disk after it: the arm mount on the
             # base, then the link trackers (mounted square to their disks), then the plate
             # under the end effector.
-            links = [seen[n].pose for n in cfg.link_trackers]
-            bases = [base * cfg.arm.mount, *links]
-            tips = [*links, ee * cfg.arm.tip_to_ee.inverse()]
-            q = joint_angles_from_frames(bases, tips)
+            links = [seen[n].pose.xyzw for n in cfg.link_trackers]
+            bases = [base.orientation_of(cfg.arm.mount), *links]
+            tips = [*links, ee.orientation_of(cfg.arm.tip_to_ee.inverse())]
+            q = joint_angles_from_orientations(bases, tips)
         axes: AxesReading | None = snap["axes"]
         twist = steer = None
         if axes is not None:

@@ -29,6 +29,7 @@ __all__ = [
     "arm_forward",
     "joint_angles",
     "joint_angles_from_frames",
+    "joint_angles_from_orientations",
     "joint_rotation",
     "joint_transform",
     "joint_transform_position",
@@ -114,7 +115,12 @@ def arm_forward(q: Sequence[float], arm: ArmGeometry, lengths: Sequence[float] |
 
 def joint_angles_from_frames(joint_bases: Sequence[Pose], joint_tips: Sequence[Pose]) -> np.ndarray:
     """q = (u0, v0, u1, v1, ...) from each joint's two disk poses (e.g. its two trackers)."""
+    return joint_angles_from_orientations([b.xyzw for b in joint_bases], [t.xyzw for t in joint_tips])
+
+
+def joint_angles_from_orientations(joint_bases: Sequence[Quat], joint_tips: Sequence[Quat]) -> np.ndarray:
+    """``joint_angles_from_frames`` from the disks' unit quaternions (x, y, z, w) alone."""
     out: list[float] = []
     for base, tip in zip(joint_bases, joint_tips, strict=True):
-        out.extend(_joint_angles(base.xyzw, tip.xyzw))
+        out.extend(_joint_angles(base, tip))
     return np.array(out)

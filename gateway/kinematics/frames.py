@@ -294,6 +294,10 @@ class Pose:
         """Compose: (T_a_b * T_b_c) = T_a_c."""
         return Pose._of(self.apply(*other._p), _qmul(self._q, other._q))
 
+    def orientation_of(self, other: Pose) -> Quat:
+        """``(self * other).xyzw`` without the position (when only an orientation is needed)."""
+        return _qunit(_qmul(self._q, other._q))
+
     def inverse(self) -> Pose:
         try:
             return self._inv
