@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from gateway.config import ArmGeometry, MracGains, SwerveGeometry, WrapStrategy
-from gateway.kinematics.constant_curvature import arm_forward, joint_angles, joint_angles_from_frames, joint_rotation, joint_transform
+from gateway.kinematics.constant_curvature import (
+    arm_forward,
+    joint_angles,
+    joint_angles_from_frames,
+    joint_angles_from_orientations,
+    joint_rotation,
+    joint_transform,
+)
 from gateway.kinematics.frames import (
     Pose,
     ReferencePoint,
@@ -67,6 +74,16 @@ def test_pose_compose_inverse() -> None:
     assert abs(abs(ident.quaternion[3]) - 1.0) < 1e-12
     p = np.array([0.3, 0.2, -0.1])
     assert np.allclose(t.inverse().transform_point(t.transform_point(p)), p)
+
+
+def test_orientation_of_is_the_composed_pose_orientation_and_joint_angles_agree() -> None:
+    for _ in range(200):
+        a, b = Pose(RNG.normal(size=3), _random_quat()), Pose(RNG.normal(size=3), _random_quat())
+        assert a.orientation_of(b) == (a * b).xyzw  # bit for bit, not just close
+        tips = [Pose(RNG.normal(size=3), _random_quat()) for _ in range(3)]
+        bases = [a * b, *tips[:2]]
+        assert np.array_equal(joint_angles_from_frames(bases, tips),
+                              joint_angles_from_orientations([p.xyzw for p in bases], [p.xyzw for p in tips]))
 
 
 def test_pose_rejects_bad_values() -> None:
