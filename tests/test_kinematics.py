@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -84,6 +86,20 @@ def test_orientation_of_is_the_composed_pose_orientation_and_joint_angles_agree(
         bases = [a * b, *tips[:2]]
         assert np.array_equal(joint_angles_from_frames(bases, tips),
                               joint_angles_from_orientations([p.xyzw for p in bases], [p.xyzw for p in tips]))
+
+
+def test_pose_is_an_immutable_value() -> None:
+    p = Pose(np.array([1.0, 2.0, 3.0]), np.array([0.0, 0.0, 0.0, 2.0]))  # normalised on the way
+    assert p.xyzw == (0.0, 0.0, 0.0, 1.0) and p.xyz == (1.0, 2.0, 3.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.foo = 1  # type: ignore[attr-defined]
+    for array in (p.position, p.quaternion, p.rotation):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = 9.0  # a caller cannot change a pose (or its cached rotation) behind its back
+    assert p == Pose([1, 2, 3], [0, 0, 0, 1]) and hash(p) == hash(Pose([1, 2, 3], [0, 0, 0, 1]))
+    assert p != Pose.identity()
+    assert pickle.loads(pickle.dumps(p)) == p and copy.deepcopy(p) == p
+    assert p.inverse() is p.inverse()  # computed once
 
 
 def test_pose_rejects_bad_values() -> None:
