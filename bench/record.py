@@ -96,6 +96,7 @@ def run_process(msgs, data_dir: Path) -> tuple[float, float]:
                     rec.on_message(link, d, m, "gateway", t_ns=time.monotonic_ns(), data=data)
                 else:
                     rec.on_message(link, d, m, None)  # the headset link's tap: the hook encodes it
+                    rec.on_turn_end()  # a loop turn: a gateway state and the CMO pose forwarded
                 in_hooks += time.perf_counter() - h0
             done = rec.sync(timeout_s=600)
             elapsed = time.perf_counter() - t0

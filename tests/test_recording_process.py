@@ -52,7 +52,7 @@ def new_session(data: Path):  # type: ignore[no-untyped-def]
 
 def feed(rec: FolderRecorder, n: int, start: int = 0) -> Counter:
     """Hand over n messages the way the runner's taps do (gateway states with their wire bytes and
-    receive time, forwarded CMO poses, session journal); returns the count per topic."""
+    receive time, forwarded CMO poses, session journal), two a turn; returns the count per topic."""
     enc = Encoder()
     state = _example("gateway_state")
     counts: Counter = Counter()
@@ -70,6 +70,8 @@ def feed(rec: FolderRecorder, n: int, start: int = 0) -> Counter:
         else:
             rec.on_message("session", "out", enc.message("session_event", _example("session_event")), None)
             counts["/session/session_event"] += 1
+        if kind % 2:
+            rec.on_turn_end()  # a loop turn: two messages
     return counts
 
 
@@ -122,10 +124,10 @@ def test_every_message_handed_over_is_in_the_mcap_and_the_counts_in_the_manifest
 
 def test_a_stalled_recorder_makes_the_loop_wait_counted_and_loses_nothing(tmp_path):
     db, session = new_session(tmp_path)
-    rec = FolderRecorder(session, study_path=PAPER, capacity=50)
+    rec = FolderRecorder(session, study_path=PAPER, capacity=2)  # frames of up to 256 messages
     os.kill(rec.pid, signal.SIGSTOP)  # the recorder gets no CPU, as on a starved machine
     sent: Counter = Counter()
-    feeder = threading.Thread(target=lambda: sent.update(feed(rec, 4000)))
+    feeder = threading.Thread(target=lambda: sent.update(feed(rec, 8000)))
     try:
         feeder.start()
         wait(lambda: rec.backpressure_waits > 0, "the hand-off to fill up")
@@ -135,10 +137,10 @@ def test_a_stalled_recorder_makes_the_loop_wait_counted_and_loses_nothing(tmp_pa
     feeder.join(DEADLINE_S)
     rec.close()
     db.close()
-    assert topic_counts(session.folder / "session.mcap") == sent and sum(sent.values()) == 4000
+    assert topic_counts(session.folder / "session.mcap") == sent and sum(sent.values()) == 8000
     r = json.loads((session.folder / "manifest.json").read_text())["recording"]
     assert r["backpressure_waits"] == rec.backpressure_waits >= 1 and r["backpressure_wait_s"] > 0
-    assert r["lost"] == 0 and r["messages_recorded"] == 4000
+    assert r["lost"] == 0 and r["messages_recorded"] == 8000
 
 
 SERVER = textwrap.dedent("""

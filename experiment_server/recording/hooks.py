@@ -3,12 +3,16 @@
 A session folder gets `session.mcap`, `session.rrd` and `manifest.json` beside the server's
 `plan.json` and tables. The writing (MCAP chunks, zstd, rerun, the manifest) happens in a
 separate process (`worker.py`), so it never holds up the session loop nor competes with it for
-the interpreter. The hooks only hand messages over: each becomes one frame (its envelope's
-bytes as they crossed the wire, with the topic and times) on a ZeroMQ PUSH socket over
-`ipc://`, bounded by `capacity` messages on each side.
+the interpreter. The hooks only collect: each message becomes a few bytes (its envelope's bytes
+as they crossed the wire, with the topic and times), and at the end of a loop turn
+(`on_turn_end`) at most every `BATCH_EVERY_S` (20 ms), or after `BATCH_MAX` messages, what was
+collected goes as one frame on a ZeroMQ PUSH socket over `ipc://` -- a socket send every few
+turns, not per message, which matters on a busy machine where each send costs a wake-up of
+ZeroMQ's I/O thread (and a chance for the scheduler to run something else). The hand-off holds
+`capacity` frames on each side.
 
 Back-pressure, never a silent drop: when the hand-off is full (the recorder is behind), the
-hook waits for room, counts it (`backpressure_waits`, `backpressure_wait_s`) and says so in the
+loop waits for room, counts it (`backpressure_waits`, `backpressure_wait_s`) and says so in the
 log at most once every 10 s; the counts go into manifest.json (`recording`). Only a recorder
 process that has died loses messages, and those are counted as `lost` and reported too.
 
@@ -35,7 +39,7 @@ from typing import IO, Any
 import zmq
 
 from experiment_server.recording.topics import topic_for
-from experiment_server.recording.worker import encode_control, encode_frame
+from experiment_server.recording.worker import encode_batch, encode_control, encode_frame
 from experiment_server.runner import NullRecorder
 from experiment_server.sessions import OpenSession
 from protocols.codec import Message, encode_message
@@ -43,9 +47,14 @@ from protocols.codec import Message, encode_message
 log = logging.getLogger("comanip.recorder")
 
 PARTS = "parts"
-HANDOFF_CAPACITY = 20_000
-"""Messages the hand-off holds on each side (the server's and the recorder's): about 50 s of a
-session at its ~410 recorded messages a second, before the loop has to wait for the recorder."""
+HANDOFF_CAPACITY = 5_000
+"""Frames the hand-off holds on each side (the server's and the recorder's), each a turn's messages:
+at least 5,000 messages and, at a session's 100-200 turns a second, half a minute or more before
+the loop has to wait for the recorder."""
+BATCH_MAX = 256  # messages in one frame at most (a turn that produces more sends more frames)
+BATCH_EVERY_S = 0.02
+"""A frame goes at most this often (the turns in between add to it): a socket send costs most on a
+busy machine, and what a SIGKILL of the server can cost is this much, not a second."""
 WARN_EVERY_S = 10.0
 READY_TIMEOUT_S = 120.0   # the recorder imports rerun and opens its files; a loaded PC is slow
 CLOSE_TIMEOUT_S = 900.0   # closing a resumed session merges its parts and rebuilds the .rrd
@@ -82,6 +91,8 @@ class FolderRecorder(NullRecorder):
         self._study_path = Path(study_path).resolve()
         self._cv = threading.Condition()
         self._ready: dict[str, Any] | None = None
+        self._batch: list[bytes] = []
+        self._sent_at = 0.0
         self._gone = False
         self._closed = False
         resumed = session.row.steps > 0
@@ -124,25 +135,38 @@ class FolderRecorder(NullRecorder):
     # --- hooks ---------------------------------------------------------------------------------
 
     def on_session_open(self, session: OpenSession, resumed: bool) -> None:
-        self._send(encode_control("manifest", fields={"resumed": resumed}))
+        self._control(encode_control("manifest", fields={"resumed": resumed}))
 
     def on_message(self, link: str, direction: str, message: Message, peer: str | None, *,
                    t_ns: int | None = None, data: bytes | None = None) -> None:
         log_time = self._clock_ns() if t_ns is None else t_ns
         offset = self._offsets.get(peer or "", 0) if direction == "in" else 0
         topic = topic_for(link, message.type, direction, peer)  # type: ignore[arg-type]
-        self._send(encode_frame(message.type, topic, encode_message(message) if data is None else data,
-                                log_time, message.stamp_ns - offset))
+        self._batch.append(encode_frame(message.type, topic, encode_message(message) if data is None else data,
+                                        log_time, message.stamp_ns - offset))
+        if len(self._batch) >= BATCH_MAX:
+            self._hand_over()
+
+    def on_turn_end(self) -> None:
+        """Hand over the messages collected (one frame), unless the last frame went under BATCH_EVERY_S ago."""
+        if self._batch and time.monotonic() - self._sent_at >= BATCH_EVERY_S:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        if self._batch:
+            batch, self._batch = self._batch, []
+            self._sent_at = time.monotonic()
+            self._send(encode_batch(batch), messages=len(batch))
 
     def on_clock_offset(self, peer: str, offset_ns: int) -> None:
         self._offsets[peer] = offset_ns
         self.clock_offsets[peer] = {"offset_ns": int(offset_ns)}
 
     def on_session_end(self, status: str) -> None:
-        self._send(encode_control("manifest", fields={"status": status}, clock_offsets=self.clock_offsets))
+        self._control(encode_control("manifest", fields={"status": status}, clock_offsets=self.clock_offsets))
 
     def on_loop_health(self, summary: Mapping[str, Any]) -> None:
-        self._send(encode_control("manifest", fields={"server_loop": dict(summary)}))
+        self._control(encode_control("manifest", fields={"server_loop": dict(summary)}))
 
     @property
     def recorder_alive(self) -> bool:
@@ -159,7 +183,7 @@ class FolderRecorder(NullRecorder):
         """Wait until the recorder has recorded everything handed over so far; its message count (None if not)."""
         self._sync_token += 1
         token = self._sync_token
-        self._send(encode_control("sync", token=token))
+        self._control(encode_control("sync", token=token))
         with self._cv:
             if not self._cv.wait_for(lambda: self._synced >= token or self._gone, timeout=timeout_s):
                 return None
@@ -169,8 +193,9 @@ class FolderRecorder(NullRecorder):
         """Hand over the last counts, let the recorder drain, close, merge the parts; wait for it."""
         if self._closed:
             return
+        self._hand_over()
         self._closed = True
-        self._send(encode_control("close", fields={"recording": self.stats()}, clock_offsets=self.clock_offsets))
+        self._control(encode_control("close", fields={"recording": self.stats()}, clock_offsets=self.clock_offsets))
         try:
             code = self._proc.wait(timeout=CLOSE_TIMEOUT_S)
         except subprocess.TimeoutExpired:
@@ -192,46 +217,49 @@ class FolderRecorder(NullRecorder):
 
     # --- the hand-off --------------------------------------------------------------------------
 
-    def _send(self, frame: bytes) -> None:
-        if self._closed and not frame.startswith(b"C"):
+    def _control(self, frame: bytes) -> None:
+        self._hand_over()  # the messages before it go first: the recorder sees them in order
+        self._send(frame, messages=0)
+
+    def _send(self, frame: bytes, messages: int) -> None:
+        """Put one frame (`messages` messages in it, 0 for a control frame) on the hand-off."""
+        if self._closed and messages:
             return
         try:
             self._push.send(frame, flags=zmq.NOBLOCK, copy=True)
-            self.handed_off += frame[:1] == b"M"
+            self.handed_off += messages
             return
         except zmq.Again:
             pass
         if not self.recorder_alive:
-            self._lose(frame)
+            self._lose(messages)
             return
-        # Back-pressure: the recorder is behind by `capacity` messages. Wait for room (never drop).
+        # Back-pressure: the recorder is `capacity` frames behind. Wait for room (never drop).
         # Counted for messages (the session's waits); a control frame (the close) waits uncounted.
-        message = frame[:1] == b"M"
-        self.backpressure_waits += message
+        self.backpressure_waits += messages > 0
         t0 = time.monotonic()
         try:
             while True:
                 if self._push.poll(100, zmq.POLLOUT):
                     try:
                         self._push.send(frame, flags=zmq.NOBLOCK, copy=True)
-                        self.handed_off += frame[:1] == b"M"
+                        self.handed_off += messages
                         return
                     except zmq.Again:
                         continue
                 if not self.recorder_alive:
-                    self._lose(frame)
+                    self._lose(messages)
                     return
         finally:
             waited = time.monotonic() - t0
-            if not message:
+            if not messages:
                 return
             self.backpressure_wait_s += waited
             self._warn(f"the recorder is behind: the session loop waited {waited * 1000:.0f} ms for it "
                        f"({self.backpressure_waits} waits, {self.backpressure_wait_s:.1f} s in all; nothing is dropped)")
 
-    def _lose(self, frame: bytes) -> None:
-        if frame[:1] == b"M":
-            self.lost += 1
+    def _lose(self, messages: int) -> None:
+        self.lost += messages
         self._warn(f"the recorder process has stopped (status {self._proc.poll()}): {self.lost} messages not "
                    "recorded so far; the session goes on. Its MCAP is salvaged when the session is resumed, or "
                    "with `comanip recover`")

@@ -4,7 +4,8 @@ Started by `hooks.FolderRecorder` (`python -m experiment_server.recording.worker
 served session. Its stdin carries one JSON line, the configuration, and then stays open: the
 server holds the other end, so end-of-file on stdin means the server is gone (even after a
 SIGKILL), and the recorder then takes what is still queued, closes the files properly and
-exits. Messages come over a ZeroMQ PULL socket (`ipc://`), one frame each (`encode_frame`).
+exits. Messages come over a ZeroMQ PULL socket (`ipc://`): a loop turn's messages in one frame
+(`encode_batch` of `encode_frame`s), or a control frame (`encode_control`).
 Its stdout reports, one JSON object a line: `ready` (the new MCAP is open), `flushed` (every
 flush, at least once a second), `synced` (an answer to a sync), `closed` (the final counts).
 
@@ -42,8 +43,13 @@ log = logging.getLogger("comanip.recorder")
 PARTS = "parts"
 HEADER = struct.Struct("<qqBH")
 """After the kind byte b"M": log time, publish time (ns, server clock), len(type), len(topic)."""
-MESSAGE, CONTROL = b"M"[0], b"C"[0]
-DRAIN_BATCH = 512  # messages taken between two checks of the flush schedule
+LENGTH = struct.Struct("<I")
+MESSAGE, CONTROL, BATCH = b"M"[0], b"C"[0], b"B"[0]
+DRAIN_BATCH = 512  # frames taken between two checks of the flush schedule
+RECORDER_NICE = 5
+"""The recorder yields the CPU to the session loop and the gateway on a busy machine; its
+hand-off absorbs the delay (it needs a few % of a core at a session's rate)."""
+SALVAGE_NICE = 10
 _PART = re.compile(r"^session\.part(\d+)(\.killed)?\.mcap$")
 
 
@@ -51,6 +57,21 @@ def encode_frame(type_name: str, topic: str, data: bytes, log_time_ns: int, publ
     """One message for the recorder process: header, type, topic, then the envelope's bytes unchanged."""
     t, tp = type_name.encode(), topic.encode()
     return b"".join((b"M", HEADER.pack(log_time_ns, publish_time_ns, len(t), len(tp)), t, tp, data))
+
+
+def encode_batch(frames: list[bytes]) -> bytes:
+    """Several message frames as one (a loop turn's worth): b"B", then each frame's length and bytes."""
+    return b"".join([b"B", *(LENGTH.pack(len(f)) + f for f in frames)])
+
+
+def split_batch(batch: bytes) -> list[bytes]:
+    out, off = [], 1
+    while off < len(batch):
+        (n,) = LENGTH.unpack_from(batch, off)
+        off += LENGTH.size
+        out.append(batch[off:off + n])
+        off += n
+    return out
 
 
 def encode_control(op: str, **fields: Any) -> bytes:
@@ -261,6 +282,10 @@ class Worker:
             self.rec.record_encoded(link_of(topic), type_name, topic, frame[off + nt + np_:], log_time_ns=log_time,
                                     publish_time_ns=pub_time)
             return None
+        if frame[0] == BATCH:
+            for one in split_batch(frame):
+                self.handle(one)
+            return None
         if frame[0] == CONTROL:
             return json.loads(frame[1:])
         log.error("recorder: a frame of unknown kind %r; ignored", frame[:1])
@@ -351,11 +376,13 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args[:1] == ["--salvage"]:
+        os.nice(SALVAGE_NICE)
         report = salvage(Path(args[1]), Path(args[2]))
         log.warning("salvaged %d messages of %s into %s (%s)", report["messages"], args[1], args[2],
                     report["stopped_at"])
         return 0
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.nice(RECORDER_NICE)
     cfg = Config.from_json(sys.stdin.buffer.readline())
     worker = Worker(cfg)
 
