@@ -1,11 +1,10 @@
 """The I/O edge of the experiment server: one loop around the session engine.
 
 Each turn of the loop (`Runner.step`): poll the headset link and the gateway link, turn what
-they report into engine events (answers, acks, peer health), run the completion rule on every
-CMO pose of the gateway's state stream for the running attempt, forward the turn's newest CMO
-pose to the headset, let time pass in the engine (`tick`), refresh the task timer / pause
-countdown the headset shows, and let the recorder hand over the turn's messages
-(`on_turn_end`). Operator actions come in through `Runner.operator` (from console.py).
+they report into engine events (answers, acks, peer health), forward every CMO pose from the
+gateway's state stream to the headset, run the completion rule on those poses for the running
+attempt, let time pass in the engine (`tick`), refresh the task timer / pause countdown the
+headset shows, and let the recorder hand over the turn's messages (`on_turn_end`). Operator actions come in through `Runner.operator` (from console.py).
 
 Every engine step goes through `_apply`, which keeps the one rule crash safety rests on:
 the step's records and the engine's new snapshot are committed to the study database in one
@@ -304,15 +303,8 @@ class Runner:
         self._turn_idle_ns = min(wait_ms * 1_000_000, self._clock_ns() - t0)
         for ev in headset_events:
             self._on_headset(ev)
-        newest: GatewayState | None = None
         for gev in self.gateway.poll(0):
-            if isinstance(gev, GatewayState):
-                newest = gev
             self._on_gateway(gev)
-        if newest is not None:
-            # The headset gets the newest CMO pose of the turn; older ones would be stale on arrival
-            # (every state is still recorded and judged for completion).
-            self.headset.publish("cmo_pose", newest.message.payload["cmo_pose"])
         self._health()
         now = self._clock_ns()
         for st in self.engine.tick(now, self.gateway.latest_cmo(), self._gateway_seen()):
@@ -501,7 +493,10 @@ class Runner:
 
     def _on_gateway(self, ev: Any) -> None:
         if isinstance(ev, GatewayState):
-            self._completion(ev.t_recv_ns, ev.message.payload["cmo_pose"])
+            # Every pose is forwarded (the recording's /cmo_pose is what the analysis reads).
+            cmo = ev.message.payload["cmo_pose"]
+            self.headset.publish("cmo_pose", cmo)
+            self._completion(ev.t_recv_ns, cmo)
         elif isinstance(ev, GatewayAcked):
             self._feed("gateway_ack", {"purpose": ev.purpose, "command": ev.command, "command_id": ev.command_id,
                                        "ok": ev.ok, "reason": ev.reason, "supervisor": ev.supervisor})
