@@ -508,7 +508,9 @@ class Supervisor:
         out: list[tuple[float, ...]] = []
         clipped = False
         for chambers in pressures:
-            row = tuple([min(hi, max(lo, p)) if isfinite(p) else lo for p in chambers])
+            # strictly inside passes as it is (the common case); the bounds themselves, -0.0 and
+            # non-finite values take the clamp, exactly as before
+            row = tuple([p if lo < p < hi else min(hi, max(lo, p)) if isfinite(p) else lo for p in chambers])
             clipped = clipped or row != tuple(chambers)  # a NaN is never equal: clipped
             out.append(row)
         if clipped:
