@@ -130,6 +130,7 @@ class PlanarPlant:
         self._rest_xyz = rest.xyz  # T_base_ee at rest
         self._rest_q = rest.xyzw
         self._rest_yaw = rest.yaw
+        self._cmo_inertia = params.cmo.yaw_inertia
         self._r_ec = (float(params.cmo.ee_to_centre.position[0]), float(params.cmo.ee_to_centre.position[1]))
         self._r_eh = (float(params.cmo.ee_to_handles.position[0]), float(params.cmo.ee_to_handles.position[1]))
         base = base_pose if base_pose is not None else Pose.identity()
@@ -177,63 +178,73 @@ class PlanarPlant:
         h = dt / n
         self._force = (float(human_force[0]), float(human_force[1]))
         self._torque = float(human_torque)
-        cmd = (twist_cmd.v_x, twist_cmd.v_y, twist_cmd.omega)
-        for _ in range(n):
-            self._substep(cmd, h)
+        self._substeps(twist_cmd.v_x, twist_cmd.v_y, twist_cmd.omega, h, n)
         self._t += dt
         self._state = self._read()
         return self._state
 
-    def _substep(self, cmd: tuple[float, float, float], h: float) -> None:
+    def _substeps(self, cmd_vx: float, cmd_vy: float, cmd_w: float, h: float, n: int) -> None:
+        """n explicit Euler substeps of h; the state is kept in locals meanwhile (the plant's inner loop)."""
         p, k = self._p, self._preset
-        # Base: rate-limited twist, then pose.
-        dvx, dvy = cmd[0] - self._vx, cmd[1] - self._vy
-        dv = math.hypot(dvx, dvy)
+        kx, ky, cx, cy, k_yaw, c_yaw = k.k_xy[0], k.k_xy[1], k.c_xy[0], k.c_xy[1], k.k_yaw, k.c_yaw
         lim = p.base_accel_max * h
-        if dv > lim:
-            dvx, dvy = dvx * lim / dv, dvy * lim / dv
-        dw = max(-p.base_yaw_accel_max * h, min(p.base_yaw_accel_max * h, cmd[2] - self._w))
-        vx, vy, w = self._vx + dvx, self._vy + dvy, self._w + dw
-        self._vx, self._vy, self._w = vx, vy, w
-        c, s = math.cos(self._psib), math.sin(self._psib)
-        wx, wy = c * vx - s * vy, s * vx + c * vy
-        self._xb += wx * h
-        self._yb += wy * h
-        self._psib += w * h
-
-        # Arm: spring-damper in the base frame between its rest point and the end effector.
-        c, s = math.cos(self._psib), math.sin(self._psib)
+        yaw_lim = p.base_yaw_accel_max * h
+        m, inertia = p.cmo.mass, self._cmo_inertia
         rx, ry = self._rest_xyz[0], self._rest_xyz[1]
-        rrx, rry = c * rx - s * ry, s * rx + c * ry
-        ax, ay = self._xb + rrx, self._yb + rry
-        vax, vay = wx - w * rry, wy + w * rrx
-        cc, sc = math.cos(self._psic), math.sin(self._psic)
-        ocx, ocy = cc * self._r_ec[0] - sc * self._r_ec[1], sc * self._r_ec[0] + cc * self._r_ec[1]  # end effector -> centre, world
-        ex, ey = self._xc - ocx, self._yc - ocy
-        vex, vey = self._vxc + self._wc * ocy, self._vyc - self._wc * ocx
-        ux, uy = ex - ax, ey - ay
-        dx, dy = c * ux + s * uy, -s * ux + c * uy  # by -psib
-        ux, uy = vex - vax, vey - vay
-        dvx_b, dvy_b = c * ux + s * uy, -s * ux + c * uy
-        fbx = -k.k_xy[0] * dx - k.c_xy[0] * dvx_b
-        fby = -k.k_xy[1] * dy - k.c_xy[1] * dvy_b
-        fax, fay = c * fbx - s * fby, s * fbx + c * fby
-        d_yaw = wrap_angle(self._psic - self._psib - self._rest_yaw)
-        tau_arm = -k.k_yaw * d_yaw - k.c_yaw * (self._wc - w)
-        self._arm_force = (fax, fay)
-
-        # CMO: rigid body about its centre, forces at the end effector and the handles.
+        ecx, ecy = self._r_ec
+        hx, hy = self._r_eh[0] - ecx, self._r_eh[1] - ecy
         fhx, fhy = self._force
-        hx, hy = self._r_eh[0] - self._r_ec[0], self._r_eh[1] - self._r_ec[1]
-        ohx, ohy = cc * hx - sc * hy, sc * hx + cc * hy
-        torque = (ohx * fhy - ohy * fhx) + (-ocx * fay + ocy * fax) + tau_arm + self._torque
-        m, inertia = p.cmo.mass, p.cmo.yaw_inertia
-        self._vxc += (fhx + fax) / m * h
-        self._vyc += (fhy + fay) / m * h
-        self._wc += torque / inertia * h
-        self._xc += self._vxc * h
-        self._yc += self._vyc * h
-        self._psic += self._wc * h
+        torque_h, rest_yaw = self._torque, self._rest_yaw
+        vx, vy, w = self._vx, self._vy, self._w
+        xb, yb, psib = self._xb, self._yb, self._psib
+        xc, yc, psic, vxc, vyc, wc = self._xc, self._yc, self._psic, self._vxc, self._vyc, self._wc
+        fax = fay = 0.0
+        c, s = math.cos(psib), math.sin(psib)
+        for _ in range(n):
+            # Base: rate-limited twist, then pose.
+            dvx, dvy = cmd_vx - vx, cmd_vy - vy
+            dv = math.hypot(dvx, dvy)
+            if dv > lim:
+                dvx, dvy = dvx * lim / dv, dvy * lim / dv
+            dw = max(-yaw_lim, min(yaw_lim, cmd_w - w))
+            vx, vy, w = vx + dvx, vy + dvy, w + dw
+            wx, wy = c * vx - s * vy, s * vx + c * vy
+            xb += wx * h
+            yb += wy * h
+            psib += w * h
+
+            # Arm: spring-damper in the base frame between its rest point and the end effector.
+            c, s = math.cos(psib), math.sin(psib)
+            rrx, rry = c * rx - s * ry, s * rx + c * ry
+            ax, ay = xb + rrx, yb + rry
+            vax, vay = wx - w * rry, wy + w * rrx
+            cc, sc = math.cos(psic), math.sin(psic)
+            ocx, ocy = cc * ecx - sc * ecy, sc * ecx + cc * ecy  # end effector -> centre, world
+            ex, ey = xc - ocx, yc - ocy
+            vex, vey = vxc + wc * ocy, vyc - wc * ocx
+            ux, uy = ex - ax, ey - ay
+            dx, dy = c * ux + s * uy, -s * ux + c * uy  # by -psib
+            ux, uy = vex - vax, vey - vay
+            dvx_b, dvy_b = c * ux + s * uy, -s * ux + c * uy
+            fbx = -kx * dx - cx * dvx_b
+            fby = -ky * dy - cy * dvy_b
+            fax, fay = c * fbx - s * fby, s * fbx + c * fby
+            d_yaw = wrap_angle(psic - psib - rest_yaw)
+            tau_arm = -k_yaw * d_yaw - c_yaw * (wc - w)
+
+            # CMO: rigid body about its centre, forces at the end effector and the handles.
+            ohx, ohy = cc * hx - sc * hy, sc * hx + cc * hy
+            torque = (ohx * fhy - ohy * fhx) + (-ocx * fay + ocy * fax) + tau_arm + torque_h
+            vxc += (fhx + fax) / m * h
+            vyc += (fhy + fay) / m * h
+            wc += torque / inertia * h
+            xc += vxc * h
+            yc += vyc * h
+            psic += wc * h
+        self._vx, self._vy, self._w = vx, vy, w
+        self._xb, self._yb, self._psib = xb, yb, psib
+        self._xc, self._yc, self._psic, self._vxc, self._vyc, self._wc = xc, yc, psic, vxc, vyc, wc
+        self._arm_force = (fax, fay)
 
     # ----------------------------------------------------------------- readings
 
