@@ -93,7 +93,7 @@ def _pressures(tau: list[float], p_bias_kpa: float, gains: MracGains) -> tuple[t
     for j in range(0, len(tau), 2):
         tu, tv = tau[j] * k, tau[j + 1] * k
         raw = (p_bias_kpa + tu, p_bias_kpa + -tu, p_bias_kpa + tv, p_bias_kpa + -tv)
-        row = tuple([min(max(r, lo), hi) for r in raw])  # np.clip, NaN kept
+        row = tuple([r if lo < r < hi else min(max(r, lo), hi) for r in raw])  # np.clip, NaN kept
         rows.append(row)
         clamped.append(raw[0] != row[0] or raw[1] != row[1])
         clamped.append(raw[2] != row[2] or raw[3] != row[3])

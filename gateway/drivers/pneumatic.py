@@ -237,7 +237,7 @@ class MavlinkPressureLink(PressureLink):
 
     def _clamp(self, values: tuple[float, ...]) -> tuple[tuple[float, ...], bool]:
         lo, hi = self._cfg.min_pressure_pa, self._cfg.max_pressure_pa
-        out = tuple([min(max(v, lo), hi) for v in values])
+        out = tuple([v if lo < v < hi else min(max(v, lo), hi) for v in values])  # inside: as it is
         return out, out != values
 
     def _due(self, now: int) -> bool:
