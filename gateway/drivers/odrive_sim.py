@@ -422,6 +422,13 @@ class OdriveSimulator(SimulatedDevice):
         return self._apply(node, command, now)  # type: ignore[arg-type]
 
     def _apply(self, node: _Node, command: oc.Command | None, now: int) -> list[oc.Frame]:
+        kind = type(command)  # the setpoints first: nearly every frame on the bus is one
+        if kind is oc.SetInputVel:
+            node.input_vel, node.input_torque = command.input_vel, command.input_torque_ff  # type: ignore[union-attr]
+            return []
+        if kind is oc.SetInputPos:
+            node.input_pos, node.input_vel, node.input_torque = command.input_pos, command.vel_ff, command.torque_ff  # type: ignore[union-attr]
+            return []
         fw = self.firmware
         if command is None:
             return []
