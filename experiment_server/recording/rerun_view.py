@@ -26,7 +26,7 @@ APP_ID = "comanip"
 CMO_SIZE = (1.37, 0.55, 0.03)   # the paper's CMO, metres
 BASE_SIZE = (0.9, 0.7, 0.35)    # chosen: the paper gives no base footprint
 ARM_MOUNT_Z = 0.35              # chosen: top of the base, where the arm is mounted
-BATCH_ROWS = 25                 # gateway states per send_columns call (0.5 s at 50 Hz)
+BATCH_ROWS = 100                # gateway states per send_columns call at most (2 s at 50 Hz; the recorder flushes every second)
 PATH_SAMPLE_NS = 50_000_000     # the CMO path gets a point every 50 ms ...
 PATH_LOG_NS = 250_000_000       # ... and is re-logged (the whole strip) every 250 ms
 
