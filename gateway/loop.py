@@ -731,8 +731,9 @@ class Pacing:
 
     The slack of each tick is slept in the one poller (command port, devices) until
     ``spin_margin_s`` before the deadline, then spun on the clock: the kernel's wake-up latency
-    lands in the spin, not in the tick. The margin is capped at a fifth of the wall period so a
-    sped-up loop does not spin away the CPU its simulated world and peers need.
+    lands in the spin, not in the tick. The margin is capped at a fifth of the period, and a
+    sped-up simulation (``--speed`` above 1) does not spin at all: its simulated world and peers
+    need that CPU more than it needs sub-millisecond wake-ups.
     """
 
     spin_margin_s: float = 0.0005
@@ -764,7 +765,9 @@ class Pacer:
         self._port = port
         self.pacing = pacing
         self._period_wall_s = period_ns / 1e9 / clock.speed
-        self.spin_margin_s = min(pacing.spin_margin_s, self._period_wall_s / 5)
+        # Spinning buys sub-millisecond wake-ups for the real robot; a sped-up simulation needs
+        # its CPU for the simulated world and its peers instead.
+        self.spin_margin_s = min(pacing.spin_margin_s, self._period_wall_s / 5) if clock.speed == 1.0 else 0.0
         self._poller = zmq.Poller()
         self._port_sockets = frozenset(port.sockets) if port is not None else frozenset()
         for sock in self._port_sockets:
