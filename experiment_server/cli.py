@@ -4,6 +4,11 @@ One module serves the four commands: `configure(parser)` picks the command by th
 `comanip` dispatcher put in `parser.prog` ("comanip serve", ...). Every error a user can cause
 (a bad study file, an unknown session or participant, a bad script, a port in use) is one line
 on stderr and exit status 2, never a traceback.
+
+`comanip serve` stops on SIGTERM, or on Ctrl-C: the first one pauses the session (a running task
+is aborted and redone after resuming), journals it, closes the gateway link (the gateway stops the
+base at once), prints one line saying where the session stands and how to resume it, and exits
+130; a second Ctrl-C exits at once (everything committed is on disk already).
 """
 
 from __future__ import annotations
@@ -17,9 +22,10 @@ from pathlib import Path
 from typing import Any
 
 from experiment_server.db import DbError
-from experiment_server.participants import ParticipantError, check_participant_id, new_participant_id, withdraw
+from experiment_server.participants import (ParticipantError, check_participant_id, held_elsewhere,
+                                            new_participant_id, withdraw)
 from experiment_server.sessions import (OpenSession, SessionError, SessionLock, create_session, open_db,
-                                        open_session, utc_now)
+                                        open_session, outputs_holding, record_output, utc_now)
 from experiment_server.study import StudyError, load_study
 
 COMMAND_NAMES = ("serve", "session", "participant", "export")
@@ -63,10 +69,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         _data_option(p)
         p = sub.add_parser("list", help="list the participants")
         _data_option(p)
-        p = sub.add_parser("withdraw", help="remove a participant's data (all sessions, all files)")
+        p = sub.add_parser("withdraw", help="remove a participant's data (all sessions, all files); asks to type "
+                                            "the id to confirm, or --yes")
         p.add_argument("participant_id")
         _data_option(p)
-        p.add_argument("--yes", action="store_true", help="do not ask for confirmation")
+        p.add_argument("--yes", action="store_true", help="do not ask for confirmation (needed without a terminal)")
     else:
         parser.add_argument("out", type=Path, help="folder for trials.csv, tlx.csv, survey_answers.csv, ...")
         _data_option(parser)
@@ -116,6 +123,9 @@ def run(args: argparse.Namespace) -> int:
     except (CliError, StudyError, SessionError, DbError, ParticipantError, OSError, ValueError) as exc:
         print(f"comanip {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C before a command had anything to save
+        print(f"comanip {args.command}: interrupted; nothing was changed by this step", file=sys.stderr)
+        return 130
 
 
 # -- participants --------------------------------------------------------------------------
@@ -152,6 +162,8 @@ def _participant_withdraw(args: argparse.Namespace) -> int:
             sessions = [r["session_id"] for r in db.sessions(pid)]
             print(f"this removes participant {pid} and sessions {', '.join(sessions) or '(none)'}: every answer, "
                   "trial, recording and table. It cannot be undone.")
+            for line in held_elsewhere(outputs_holding(args.data, pid, sessions)):
+                print(line)
             if not sys.stdin.isatty():
                 raise CliError("confirmation needed: run again with --yes")
             if input(f"type {pid} to confirm: ").strip().upper() != pid:
@@ -193,6 +205,8 @@ def _export(args: argparse.Namespace) -> int:
                 if db.session(sid) is None:
                     raise CliError(f"no session {sid} in {db.path}")
         counts = export_tables(db, args.out, args.session)
+        sessions = args.session or [r["session_id"] for r in db.sessions()]
+    record_output(args.data, "export", args.out, sessions)  # a withdrawal will say this folder holds their rows
     for name, n in counts.items():
         print(f"{args.out / name}: {n} row(s)")
     return 0
@@ -204,6 +218,12 @@ def _export(args: argparse.Namespace) -> int:
 def _open_for_serving(args: argparse.Namespace, db: Any, study: Any) -> OpenSession:
     session_id = getattr(args, "session", None)
     if session_id:
+        row = db.session(session_id)
+        if row is not None and row.status != "running":
+            # Checked before anything opens the folder: serving an ended session changes nothing.
+            raise CliError(f"session {session_id} has ended ({row.status} at {row.ended_utc or row.updated_utc}); "
+                           "there is nothing to serve. Its data: `comanip export OUT --session "
+                           f"{session_id}`; a new session for the participant needs --another-session")
         return open_session(db, args.data, session_id, study=study)
     if study is None:
         raise CliError("give --study FILE for a new session, or --session ID to resume one")
@@ -272,25 +292,54 @@ def _serve(args: argparse.Namespace) -> int:
         f"gateway {args.gateway}:{args.gateway_command_port} (state :{args.gateway_state_port})")
     runner = Runner(session, db, headset, gateway, recorder=recorder, clock_ns=timebase)
     operator = (ScriptedOperator(rules, out=out) if rules is not None else InteractiveConsole(out=out))
-    stopping = {"flag": False}
+    stopping = {"flag": False, "interrupts": 0}
 
     def on_term(signum: int, frame: Any) -> None:
         stopping["flag"] = True
 
+    def on_interrupt(signum: int, frame: Any) -> None:
+        stopping["interrupts"] += 1
+        if stopping["interrupts"] > 1:  # the second Ctrl-C: at once; every committed step is on disk
+            os.write(2, b"\ncomanip serve: second Ctrl-C: exiting now; resume with the same command\n")
+            os._exit(130)
+        stopping["flag"] = True
+
     signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_interrupt)
+    code = 0
     try:
         code = run_session(runner, operator, should_stop=lambda: stopping["flag"])
-    except KeyboardInterrupt:
-        code = 130
+        if stopping["interrupts"]:
+            code = 130
+            out(_interrupted(runner, args))
     finally:
         runner.close()
         lock.release()
         db.close()
+    if code == 130:
+        return code
     with open_db(args.data) as db2:
         row = db2.session(session.session_id)
     if row is not None:
         out(f"session {session.session_id}: {row.status}, state {row.state}; tables in {session.folder / 'tables'}")
     return code
+
+
+def _interrupted(runner: Any, args: argparse.Namespace) -> str:
+    """Ctrl-C: pause the session (journaled; a running task is aborted), say where it stands.
+    The robot stops when `runner.close()` says goodbye to the gateway right after."""
+    if not runner.engine.ended and not runner.engine.paused:
+        runner.operator("pause", {"reason": "Ctrl-C, the server is stopping"})
+    if not runner.engine.ended:
+        runner.operator("note", {"text": "the experiment server was stopped with Ctrl-C"})
+    v = runner.view()
+    where = v.state + (f", set {v.set_index + 1}/{v.n_sets}" if v.set_index is not None else "")
+    if v.task_index is not None:
+        where += f" task {v.task_index + 1}/{v.n_tasks}"
+    if v.ended:
+        return f"stopped (Ctrl-C): session {v.session_id} had ended ({v.ended_status}); the robot is stopped"
+    return (f"stopped (Ctrl-C): session {v.session_id} paused in {where}, {v.completed_trials} tasks done; the robot "
+            f"is stopped; resume with: comanip serve --session {v.session_id} --data {args.data}")
 
 
 def _loopback(host: str) -> bool:

@@ -5,10 +5,13 @@ Both are *operators*: `poll(view)` returns the actions to take now, given the ru
 on `quit` (or, for a script, when the session has ended).
 
 Interactive (`InteractiveConsole`): a line-based terminal. It prints the session state whenever
-it changes (state, set, task, pause, headset and robot health) and every few seconds while a
-timer runs (the task timer, the countdown, the familiarization limit), and takes commands; `help`
-lists them. TLX and survey answers given on paper or a tablet are typed with `tlx` and `survey`, which
-ask one value per line and check each against its scale before anything is sent.
+it changes (state, set, task, pause, headset and robot health, the condition being applied and
+the gateway's refusal of it, verbatim) and every few seconds while a timer runs (the task timer,
+the countdown, the familiarization limit), and takes commands; `help` lists them. A `gateway`
+command is answered twice: `sent` when it is on its way, then the gateway's own answer, verbatim
+(`gateway arm: refused: cannot arm: ...`), never `ok` for a command the gateway refused. TLX and
+survey answers given on paper or a tablet are typed with `tlx` and `survey`, which ask one value
+per line and check each against its scale before anything is sent.
 
 Scripted (`ScriptedOperator`, `load_script`): a YAML/JSON list of rules, used by tests and the
 demo. A rule fires its action when its condition holds, `after_s` seconds after that situation
@@ -30,7 +33,8 @@ session that was killed and resumed::
     - {when: {state: ended}, do: quit}
 
 Condition keys: state (a name or a list), paused, set_index, task_index, attempt, task,
-gateway (supervisor state), robot_ready, headset (connected: true/false), prompt (survey/tlx).
+gateway (supervisor state), robot_ready, headset (connected: true/false), prompt (survey/tlx),
+applying (a condition is being applied or re-applied: true/false).
 """
 
 from __future__ import annotations
@@ -55,7 +59,7 @@ __all__ = ["InteractiveConsole", "ScriptError", "ScriptedOperator", "load_script
 
 SCRIPT_ACTIONS = (*OPERATOR_ACTIONS, *TYPED_ACTIONS, "quit")
 _WHEN_KEYS = {"state", "paused", "set_index", "task_index", "attempt", "task", "gateway", "robot_ready",
-              "headset", "prompt"}
+              "headset", "prompt", "applying"}
 
 
 class ScriptError(ValueError):
@@ -85,6 +89,7 @@ class Rule:
             "task_index": view.task_index, "attempt": view.attempt, "task": view.task,
             "gateway": view.gateway.supervisor, "robot_ready": view.gateway.ready,
             "headset": bool(view.headsets), "prompt": None if view.prompt is None else view.prompt["kind"],
+            "applying": bool(view.applying),
         }
         for key, want in self.when.items():
             got = values[key]
@@ -98,7 +103,37 @@ class Rule:
 
 def _situation(view: RunnerView) -> tuple[Any, ...]:
     return (view.state, view.paused, view.set_index, view.task_index, view.attempt, view.gateway.supervisor,
-            bool(view.headsets))
+            bool(view.headsets), bool(view.applying))
+
+
+def describe_result(action: str, args: Mapping[str, Any], step: Step) -> str:
+    """What the console says of an action: a gateway command is only `sent` (its answer comes later)."""
+    if action == "gateway" and step.accepted:
+        return f"gateway {args.get('command')}: sent; the gateway's answer follows"
+    name = f"gateway {args.get('command')}" if action == "gateway" else action
+    return f"{name}: ok" if step.accepted else f"{name}: refused: {step.reason}"
+
+
+def describe_answer(answer: Mapping[str, Any]) -> str:
+    """The gateway's answer to an operator command, verbatim."""
+    if answer["ok"]:
+        return f"gateway {answer['command']}: done (supervisor {answer['supervisor']})"
+    reason = answer["reason"] if answer["reason"].startswith("refused") else f"refused: {answer['reason']}"
+    return f"gateway {answer['command']}: {reason} (supervisor {answer['supervisor']})"
+
+
+class _Answers:
+    """Says each new gateway answer to an operator command once (not those of an earlier run)."""
+
+    def __init__(self) -> None:
+        self._seen: int | None = None
+
+    def new(self, view: RunnerView) -> str | None:
+        n, answer = view.gateway_answer
+        before, self._seen = self._seen, n
+        if before is None or n == before or answer is None:
+            return None
+        return describe_answer(answer)
 
 
 def load_script(path: str | Path) -> list[Rule]:
@@ -162,9 +197,13 @@ class ScriptedOperator:
         self._clock = clock
         self._out = off_loop(out)
         self._last: Rule | None = None
+        self._answers = _Answers()
 
     def poll(self, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
         now = self._clock()
+        said = self._answers.new(view)
+        if said is not None and self._out is not None:
+            self._out(f"script: {said}")
         sit = _situation(view)
         for rule in self.rules:
             if rule.once and rule.fired:
@@ -185,9 +224,9 @@ class ScriptedOperator:
             return [(rule.do, dict(rule.args))]  # one action per turn: the next rule sees its effect
         return []
 
-    def result(self, action: str, step: Step) -> None:
+    def result(self, action: str, step: Step, args: Mapping[str, Any] | None = None) -> None:
         if self._out is not None:
-            self._out(f"script: {action}: {'ok' if step.accepted else 'refused: ' + step.reason}")
+            self._out(f"script: {describe_result(action, args or {}, step)}")
         if not step.accepted and self._last is not None:
             self._last._done_for = None  # may fire again after retry_s
             self._last._next_try = self._clock() + self._last.retry_s
@@ -211,13 +250,16 @@ commands (arguments in CAPITALS):
   note TEXT               add a note to the journal
   end yes                 end the session early
   gateway COMMAND         arm | disarm | estop | clear_estop | zero | mrac_settle | mrac_freeze
+                          (says `sent`, then the gateway's answer: done, or refused and why)
+  reapply                 apply the condition in force again (clear a deadman stop, the study's
+                          steps, arm); the session pauses until it is done, then `resume`
   tlx                     type the participant's NASA-TLX for this set (asks each value)
   survey                  type the participant's survey answers (asks each item)
   help | quit"""
 
 _ALIASES = {"removed": "confirm_support_removed", "support-removed": "confirm_support_removed",
             "returned": "confirm_support_returned", "support-returned": "confirm_support_returned",
-            "end-familiarization": "end_familiarization", "abort": "abort_task"}
+            "end-familiarization": "end_familiarization", "abort": "abort_task", "reapply": "reapply_condition"}
 
 
 @dataclass
@@ -243,6 +285,7 @@ class InteractiveConsole:
         self._status_every_s = status_every_s
         self._clock = clock
         self._last_status = 0.0
+        self._answers = _Answers()
         threading.Thread(target=self._read, args=(stream,), daemon=True, name="console-input").start()
 
     def _read(self, stream: TextIO) -> None:
@@ -252,7 +295,7 @@ class InteractiveConsole:
 
     def poll(self, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
         shown = (view.state, view.paused, view.set_index, view.task_index, view.attempt, view.headsets,
-                 view.gateway.supervisor, view.gateway.ready, view.refusal, view.alignment)
+                 view.gateway.supervisor, view.gateway.ready, view.refusal, view.alignment, view.applying)
         now = self._clock()
         running = view.trial_elapsed_s is not None or view.timer_s is not None
         if shown != self._shown or (running and self._form is None and now - self._last_status >= self._status_every_s):
@@ -260,6 +303,9 @@ class InteractiveConsole:
             self._shown = shown
             self._last_status = now
             self._out(format_view(view))
+        said = self._answers.new(view)
+        if said is not None:
+            self._out(said)
         try:
             line = self._lines.get_nowait()
         except queue.Empty:
@@ -366,8 +412,8 @@ class InteractiveConsole:
         self._form = None
         return [form.finish(form.got)]
 
-    def result(self, action: str, step: Step) -> None:
-        self._out(f"{action}: ok" if step.accepted else f"{action}: refused: {step.reason}")
+    def result(self, action: str, step: Step, args: Mapping[str, Any] | None = None) -> None:
+        self._out(describe_result(action, args or {}, step))
 
     def report(self, text: str) -> None:
         self._out(text)
@@ -387,8 +433,8 @@ def format_view(v: RunnerView) -> str:
         parts.append(f"timer {v.timer_s:.1f} s")
     parts.append(f"headset: {', '.join(v.headsets) or 'none'}")
     parts.append(f"frames: {v.alignment or 'not aligned'}")
-    if v.refusal:
-        parts.append(f"gateway refused the condition ({v.refusal}); asking again")
+    if v.applying:
+        parts.append(v.applying + (f" ({v.refusal})" if v.refusal else ""))
     g = v.gateway
     parts.append(f"robot: {'ready' if g.ready else 'NOT READY (' + g.why_not_ready() + ')'}")
     parts.append(f"done {v.completed_trials} tasks")
@@ -473,7 +519,7 @@ def _drive(runner: Runner, operator: Any, linger_s: float, should_stop: Callable
             except UnknownAction as exc:
                 operator.report(str(exc))
                 continue
-            operator.result(action, step)
+            operator.result(action, step, args)
         if runner.finished and operator.exits_when_ended:
             ended_at = ended_at or time.monotonic()
             if time.monotonic() - ended_at >= linger_s:  # let the last messages reach the headset

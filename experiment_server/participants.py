@@ -8,7 +8,11 @@ version and the time (the `consents` table). A lab that needs to link an id to a
 that key on paper or in its own protected system, outside the data directory.
 
 Withdrawal deletes every database row of the participant and every file of their sessions,
-and returns what was removed so the operator can confirm it to the participant.
+and returns what was removed so the operator can confirm it to the participant. Tables written
+outside the session folders by `comanip export` and `comanip analyze` are not deleted (they are
+the operator's copies, possibly shared): the data directory records where they were written
+(sessions.record_output), and the withdrawal lists each such folder that still names the person
+or one of their sessions, so the operator can delete it or write it again without them.
 """
 
 from __future__ import annotations
@@ -19,10 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiment_server.db import StudyDb
-from experiment_server.sessions import SessionLock, session_dir
+from experiment_server.sessions import Output, SessionLock, forget_outputs, outputs_holding, session_dir
 
-__all__ = ["ID_ALPHABET", "ParticipantError", "Withdrawal", "check_participant_id", "new_participant_id",
-           "withdraw"]
+__all__ = ["ID_ALPHABET", "ParticipantError", "Withdrawal", "check_participant_id", "held_elsewhere",
+           "new_participant_id", "withdraw"]
 
 ID_ALPHABET = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"  # Crockford base 32: no I, L, O, U
 _BODY = 5
@@ -58,6 +62,7 @@ class Withdrawal:
     rows: dict[str, int]
     folders: tuple[str, ...]
     files: int
+    elsewhere: tuple[Output, ...] = ()
 
     def summary(self) -> str:
         rows = ", ".join(f"{n} {t}" for t, n in self.rows.items() if n)
@@ -66,7 +71,19 @@ class Withdrawal:
             lines.append(f"deleted {self.files} file(s) in {len(self.folders)} session folder(s): " + ", ".join(self.folders))
         else:
             lines.append("no session folders on disk")
+        lines += held_elsewhere(self.elsewhere)
         return "\n".join(lines)
+
+
+def held_elsewhere(outputs: tuple[Output, ...] | list[Output]) -> list[str]:
+    """Lines naming the export and analysis folders that still hold a participant's rows."""
+    if not outputs:
+        return []
+    lines = [f"{len(outputs)} folder(s) written earlier still hold their rows; delete each, or write it again "
+             "without them (`comanip export` / `comanip analyze`):"]
+    what = {"export": "comanip export", "analysis": "comanip analyze"}
+    lines += [f"  {o.path}  ({what.get(o.kind, o.kind)}, {o.utc})" for o in outputs]
+    return lines
 
 
 def withdraw(db: StudyDb, data_dir: Path, participant_id: str) -> Withdrawal:
@@ -83,6 +100,7 @@ def withdraw(db: StudyDb, data_dir: Path, participant_id: str) -> Withdrawal:
                 raise ParticipantError(f"session {sid} of {pid} is being run by a server (pid {lock.holder()}); "
                                        "stop it first")
             locks.append(lock)
+        elsewhere = tuple(outputs_holding(data_dir, pid, sessions))
         rows = db.delete_participant(pid)
         folders, files = [], 0
         for sid in sessions:
@@ -95,4 +113,5 @@ def withdraw(db: StudyDb, data_dir: Path, participant_id: str) -> Withdrawal:
             lock.release()
     for folder in folders:
         shutil.rmtree(folder)
-    return Withdrawal(pid, rows, tuple(folders), files)
+    forget_outputs(data_dir, sessions)
+    return Withdrawal(pid, rows, tuple(folders), files, elsewhere)

@@ -994,6 +994,13 @@ class Engine:
                 if outcome == "wait":
                     c["refusal"] = why
                     return
+            elif self._clear_outcome(c)[0] == "send" and self._gateway is not None \
+                    and self._gateway.tick > c.get("cleared_at_tick", -1):
+                # The deadman latched while the condition was being applied (the server was slow),
+                # as a state newer than our last clear shows: clear it again first (the gateway
+                # refuses most steps in ESTOP).
+                c["steps"].insert(c["step"], {"command": "clear_estop", "only_after": DEADMAN_STOP})
+                continue
             c["pending"] = f"{step['command']}:{c['target']}:{c['serial']}.{c['step']}"
             c["retry_ns"] = now_ns + int(self.study.retry_s * 1e9)  # also the ack timeout
             payload = self.study.condition(c["condition"]).to_payload() if step["command"] == "set_condition" else None
@@ -1003,6 +1010,8 @@ class Engine:
 
     def _a_next_change_step(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
         c = ctx["change"]
+        if c["steps"][c["step"]].get("only_after") and self._gateway is not None:
+            c["cleared_at_tick"] = self._gateway.tick  # states up to this one may still show the stop
         c["step"] += 1
         c["refusal"] = ""
         self._a_send_change_step(ctx, e, now_ns, out)

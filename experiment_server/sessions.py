@@ -3,6 +3,9 @@
 Layout (documented in docs/running-a-study.md)::
 
     DATA/study.db                      the study database (db.py), the record of truth
+    DATA/outputs.jsonl                 where `comanip export` and `comanip analyze` wrote tables from
+                                       which sessions (record_output), so a withdrawal can say which
+                                       of those folders still hold the person's rows
     DATA/sessions/<session_id>/
         plan.json                      the saved plan (also in the database)
         manifest.json                  provenance (written by the recorder)
@@ -30,8 +33,12 @@ from experiment_server.plan import SessionPlan, make_plan
 from experiment_server.session import Engine
 from experiment_server.study import Study, StudyError, load_study_text
 
-__all__ = ["OpenSession", "SessionError", "SessionLock", "create_session", "db_path", "open_session",
-           "session_dir", "utc_now", "write_json_atomic"]
+__all__ = ["OUTPUTS_NAME", "OpenSession", "Output", "SessionError", "SessionLock", "create_session", "db_path",
+           "forget_outputs", "open_session", "outputs_holding", "record_analysis", "record_output", "session_dir",
+           "utc_now", "write_json_atomic"]
+
+OUTPUTS_NAME = "outputs.jsonl"
+_SCAN_BYTES = 64 * 1024 * 1024  # files larger than this are not searched for ids (no table is that big)
 
 
 class SessionError(RuntimeError):
@@ -65,6 +72,98 @@ def write_json_atomic(path: Path, obj: object) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+@dataclass(frozen=True)
+class Output:
+    """A folder `comanip export` or `comanip analyze` wrote from some sessions."""
+
+    kind: str  # export | analysis
+    path: str
+    sessions: tuple[str, ...]
+    utc: str
+
+
+def record_output(data_dir: Path, kind: str, out: Path, session_ids: list[str] | tuple[str, ...]) -> None:
+    """Append where tables of these sessions were written (one JSON line, appended atomically)."""
+    line = json.dumps({"kind": kind, "path": str(Path(out).resolve()), "sessions": sorted(set(session_ids)),
+                       "utc": utc_now()}, sort_keys=True) + "\n"
+    fd = os.open(Path(data_dir) / OUTPUTS_NAME, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line.encode("utf-8"))
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def record_analysis(out: Path, session_folders: list[Path]) -> None:
+    """`comanip analyze` read these session folders (DATA/sessions/ID) into `out`: record it in
+    each one's data directory. Folders outside a data directory are not recorded."""
+    by_data: dict[Path, list[str]] = {}
+    for folder in session_folders:
+        folder = Path(folder).resolve()
+        data = folder.parent.parent
+        if folder.parent.name == "sessions" and (data / DB_NAME).exists():
+            by_data.setdefault(data, []).append(folder.name)
+    for data, sids in by_data.items():
+        record_output(data, "analysis", out, sids)
+
+
+def _outputs(data_dir: Path) -> list[Output]:
+    path = Path(data_dir) / OUTPUTS_NAME
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        return []
+    out = []
+    for line in lines:
+        try:
+            d = json.loads(line)
+            out.append(Output(str(d["kind"]), str(d["path"]), tuple(d["sessions"]), str(d["utc"])))
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut by a crash: skip it
+    return out
+
+
+def _mentions(folder: Path, needles: tuple[str, ...]) -> bool:
+    for p in folder.rglob("*"):
+        try:
+            if p.is_file() and p.stat().st_size <= _SCAN_BYTES:
+                text = p.read_bytes()
+                if any(n.encode() in text for n in needles):
+                    return True
+        except OSError:
+            continue
+    return False
+
+
+def outputs_holding(data_dir: Path, participant_id: str, session_ids: list[str]) -> list[Output]:
+    """The recorded export and analysis folders written from these sessions that still exist and
+    still name the participant or one of the sessions in a file (newest first, one per folder)."""
+    wanted = set(session_ids)
+    seen: dict[str, Output] = {}
+    for o in _outputs(data_dir):
+        if wanted & set(o.sessions):
+            seen[o.path] = o
+    needles = (participant_id, *session_ids)
+    return [o for o in sorted(seen.values(), key=lambda o: o.utc, reverse=True)
+            if Path(o.path).is_dir() and _mentions(Path(o.path), needles)]
+
+
+def forget_outputs(data_dir: Path, session_ids: list[str]) -> None:
+    """Drop these sessions from the record of outputs (a withdrawn participant's)."""
+    path = Path(data_dir) / OUTPUTS_NAME
+    if not path.exists():
+        return
+    gone = set(session_ids)
+    kept = []
+    for o in _outputs(data_dir):
+        rest = [s for s in o.sessions if s not in gone]
+        if rest:
+            kept.append(json.dumps({"kind": o.kind, "path": o.path, "sessions": rest, "utc": o.utc}, sort_keys=True))
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(line + "\n" for line in kept), encoding="utf-8")
+    os.replace(tmp, path)
 
 
 class SessionLock:

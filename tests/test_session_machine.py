@@ -440,6 +440,8 @@ def reapply(d: Driver) -> list[str]:
         if d.engine.awaited_purpose is not None:
             command = d.engine.awaited_purpose.split(":")[0]
             step = d.ack_condition(supervisor="DISARMED" if command == "clear_estop" else "ARMED")
+            if command == "clear_estop" and d.gateway is not None:  # its next state shows it cleared
+                d.gateway = GatewaySeen(d.gateway.tick, "DISARMED", (), d.gateway.condition)
         else:
             steps = d.wait(d.study.pause_s)
             assert steps, "the recovery does not go on"
@@ -528,6 +530,29 @@ def test_a_refused_clear_counts_as_done_when_the_gateway_is_out_of_estop(study):
     # the operator's own clear_estop got there first: the server's is refused, the gateway is DISARMED
     step = d.ack_condition(ok=False, reason="refused: clear_estop is not allowed in DISARMED", supervisor="DISARMED")
     assert d.sent(step) == ["set_condition"]
+
+
+def test_a_deadman_stop_while_applying_is_cleared_before_the_step_is_asked_again(study):
+    d = Driver(study)
+    d.do("consent")
+    d.do("survey_answered", questionnaire="pre", answers=d.answers("pre"))
+    d.gateway = GatewaySeen(1, "RUNNING", (), None)
+    d.ack_condition()  # set_condition
+    # the server stalled: the gateway latched its deadman and refuses the next step
+    d.gateway = GatewaySeen(2, "ESTOP", DEADMAN, "B")
+    d.ack_condition(ok=False, reason="refused: mrac_settle is not allowed in ESTOP", supervisor="ESTOP")
+    assert "not allowed in ESTOP" in d.engine.change_refusal
+    sent = [c for st in d.wait(study.retry_s) for c in d.sent(st)]
+    assert sent == ["clear_estop"]
+    d.gateway = GatewaySeen(3, "DISARMED", (), "B")
+    assert d.sent(d.ack_condition(supervisor="DISARMED")) == ["mrac_settle"]
+    d.ack_condition()
+    assert [c for st in d.wait(study.pause_s) for c in d.sent(st)] == ["mrac_freeze"]  # after the settling wait
+    # a stop with another reason is left to the operator: the refusal is shown, the step asked again
+    d.gateway = GatewaySeen(4, "ESTOP", ("limit_speed: base 0.9 m/s",), "B")
+    d.ack_condition(ok=False, reason="refused: mrac_freeze is not allowed in ESTOP", supervisor="ESTOP")
+    assert [c for st in d.wait(study.retry_s) for c in d.sent(st)] == ["mrac_freeze"]
+    assert "not allowed in ESTOP" in d.engine.change_refusal
 
 
 def test_a_gateway_restart_mid_task_aborts_and_applies_the_condition_again(study):

@@ -11,6 +11,9 @@
 - {when: {state: consent}, do: consent}
 - {when: {state: familiarization, robot_ready: true}, after_s: 0.2, do: end_familiarization}
 - {when: {state: support_removal, robot_ready: true, headset: true}, do: confirm_support_removed}
-- {when: {state: support_return}, do: confirm_support_returned}
-# After a restart (or a dropped headset, or a stopped robot) the session waits paused: resume once all is ready.
-- {when: {paused: true, robot_ready: true, headset: true}, after_s: 0.1, do: resume}
+- {when: {state: support_return}, after_s: 0.2, do: confirm_support_returned}  # putting the support back takes a moment
+# After a restart (or a dropped headset, or a stopped robot) the session waits paused. Where the robot is in use
+# (familiarization to the last task) the server first applies the condition again and arms it: resume once it is
+# done and all is ready. Where it is not (consent, the surveys, putting the support back, the TLX) the headset is enough.
+- {when: {paused: true, robot_ready: true, headset: true, applying: false}, after_s: 0.1, do: resume}
+- {when: {paused: true, state: [consent, pre_survey, support_return, tlx, post_survey], headset: true}, after_s: 0.1, do: resume}
