@@ -197,6 +197,7 @@ def facts() -> dict[str, str]:
         "hello_retry_s": f"{rules.HELLO_RETRY_MS / 1000:g}",
         "server_silent_ms": str(rules.SERVER_SILENT_MS),
         "not_welcomed": rules.NOT_WELCOMED,
+        "alignment_needed": rules.ALIGNMENT_NEEDED,
     }
 
 

@@ -123,7 +123,8 @@ def plan_faults(seed: int, kills: int, gateway_restarts: int, headset_restarts: 
     # A `paused` kill goes right after a server kill where the robot is in use, so it hits the
     # restarted server while it applies the condition again: the one nearest its drawn set.
     for p in (f for f in faults if f.phase == "paused"):
-        hosts = [i for i, f in enumerate(ordered) if f.kind == "server" and f.phase in REAPPLIED]
+        hosts = [i for i, f in enumerate(ordered) if f.kind == "server" and f.phase in REAPPLIED
+                 and not (i + 1 < len(ordered) and ordered[i + 1].phase == "paused")]  # one each while they last
         if not hosts:
             hosts = [i for i, f in enumerate(ordered) if f.kind == "server"] or [len(ordered) - 1]
         at = min(hosts, key=lambda i: (abs((ordered[i].set_index or 0) - (p.set_index or 0)), -i))
@@ -139,6 +140,7 @@ class Outcome:
     """What a run did and found."""
 
     injected: list[str] = field(default_factory=list)
+    missed: list[str] = field(default_factory=list)
     phases_hit: Counter[str] = field(default_factory=Counter)
     failures: list[str] = field(default_factory=list)
     wall_s: float = 0.0
@@ -355,13 +357,14 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
 
         for n, fault in enumerate(faults, 1):
             delay = fault.delay_s
-            for attempt in range(6):
+            now: dict[str, Any] | None = None
+            for _ in range(6):
                 # Consent is also hit while the server starts; every other phase in a running server.
                 now = wait_until(lambda s: (_in_phase(s, fault) and (fault.phase == "consent" or s["steps"] >
                                                                      stack.steps_at_start)) or _past(s, fault, n_sets),
                                  fault.where())
                 if not _in_phase(now, fault):
-                    raise Aborted(f"fault {n} ({fault.kind} in {fault.where()}): the session went past it: {now}")
+                    break  # the session went past it (a phase shorter than the poll): missed
                 end = time.monotonic() + delay
                 while time.monotonic() < end and _in_phase(now, fault):
                     time.sleep(0.003)
@@ -369,11 +372,15 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
                         now = watch.now()
                     except sqlite3.OperationalError:
                         pass
-                if _in_phase(now, fault):
-                    break
-                if fault.phase not in RECURRING:
-                    break  # inject now: the phase just ended (recorded as the phase it ended in)
+                if _in_phase(now, fault) or fault.phase not in RECURRING:
+                    break  # in it; or it just ended and does not come back: inject now, as the phase it is
                 delay /= 2  # overshot a short phase: try its next occurrence with a shorter delay
+            assert now is not None
+            if now["status"] != "running" or _past(now, fault, n_sets) and not _in_phase(now, fault) \
+                    and fault.phase in RECURRING:
+                outcome.missed.append(f"fault {n} ({fault.kind} in {fault.where()}): the session went past it")
+                say(f"fault {n}/{len(faults)}: missed ({fault.kind} in {fault.where()}: the session went past it)")
+                continue
             hit = "paused" if fault.phase == "paused" and now["paused"] else _phase_of(now)
             outcome.phases_hit[f"{fault.kind}:{hit}"] += 1
             where = f"{now['state']}{' (paused)' if now['paused'] else ''}"
@@ -420,7 +427,8 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
             out(f"kept {work} for a look")
     for line in outcome.failures:
         out(f"FAILED: {line}")
-    out(("PASS" if outcome.ok else "FAIL") + f": {len(outcome.injected)} faults in {outcome.wall_s:.0f} s; "
+    out(("PASS" if outcome.ok else "FAIL") + f": {len(outcome.injected)} faults injected, {len(outcome.missed)} "
+        f"missed, in {outcome.wall_s:.0f} s; "
         + ", ".join(f"{k} {v}" for k, v in sorted(outcome.phases_hit.items())))
     return outcome
 
