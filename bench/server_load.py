@@ -11,8 +11,9 @@ stops the hogs when the session is over. From the session folder and the gateway
   (manifest.json `server_loop`, on the session's clock: simulated ms under --speed; `wall_*`
   divides by the speed);
 - `deadman_trips`: the gateway's supervisor went to ESTOP for the deadman (heartbeat silence);
-- `spurious_stops`: every ESTOP in the run (the operator script never stops the robot, so each
-  one is a stop the participant would have felt for nothing), with their reasons;
+- `spurious_stops`: every ESTOP in the run but the one when the server says goodbye at the end
+  (the operator script never stops the robot, so each is a stop the participant would have felt
+  for nothing); `stop_reasons` lists them all;
 - `heartbeat_gap_ms_p99`, `heartbeat_gap_ms_max`, `heartbeat_gaps_over_200ms`: the gaps between the
   deadman heartbeats the server sent (their send times in the MCAP), to tell a server that went
   quiet from a gateway that judged it late;
@@ -67,6 +68,11 @@ def estops(gateway_log: Path) -> list[str]:
         if m:
             out.append(m["reasons"] or "")
     return out
+
+
+def _goodbye(reasons: str) -> bool:
+    """The stop of a server that said goodbye (the session is over, or it was stopped): not spurious."""
+    return reasons.startswith("server_lost:") and "said goodbye" in reasons and ";" not in reasons
 
 
 def heartbeat_gaps_ms(mcap: Path) -> tuple[float, float, int]:
@@ -125,7 +131,7 @@ def measure(args: argparse.Namespace, out: Path) -> dict[str, object]:
         "turns_over_50ms": loop["turns_over_50ms"], "turns": loop.get("turns"),
         "wall_turn_ms_p99": round(loop["turn_ms_p99"] / speed, 3), "wall_turn_ms_max": round(loop["turn_ms_max"] / speed, 3),
         "deadman_trips": sum(1 for r in stops if "deadman" in r),
-        "spurious_stops": len(stops), "stop_reasons": stops,
+        "spurious_stops": sum(1 for r in stops if not _goodbye(r)), "stop_reasons": stops,
         "heartbeat_gap_ms_p99": beats[0], "heartbeat_gap_ms_max": beats[1], "heartbeat_gaps_over_200ms": beats[2],
         "completed_trials": completed, "planned_trials": planned_trials,
         "recording": manifest.get("recording", {}),
