@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -59,6 +60,22 @@ class InvalidPayload(ProtocolError):
     reason = "invalid_payload"
 
 
+class NonFiniteNumber(ProtocolError):
+    """A number that parses to infinity (e.g. `1e400`): valid JSON text, never a valid pose or gain."""
+
+    reason = "non_finite"
+
+
+class IntegerOutOfRange(ProtocolError):
+    """An integer outside int64 (what the C# side and every ns stamp use), however many digits."""
+
+    reason = "integer_out_of_range"
+
+
+INT64_MIN, INT64_MAX = -(2 ** 63), 2 ** 63 - 1
+_INT64_DIGITS = len(str(INT64_MIN))
+
+
 @dataclass(frozen=True, slots=True)
 class Message:
     """One decoded, validated message."""
@@ -90,7 +107,7 @@ def decode(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES,
     if len(data) > max_bytes:
         raise OversizedMessage(f"{len(data)} bytes > limit {max_bytes}")
     try:
-        obj = json.loads(data, parse_constant=_reject_constant)
+        obj = json.loads(data, parse_constant=_reject_constant, parse_float=_finite_float, parse_int=_int64)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MalformedMessage(f"not JSON: {exc}") from None
     except RecursionError:
@@ -109,6 +126,24 @@ def decode(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES,
 def _reject_constant(name: str) -> float:
     """NaN and Infinity are not JSON (RFC 8259) and must never reach a pose or a controller."""
     raise json.JSONDecodeError(f"{name} is not allowed", name, 0)
+
+
+def _finite_float(text: str) -> float:
+    """`1e400` is valid JSON but overflows to infinity: refuse it like the word Infinity."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise NonFiniteNumber(f"number {text[:32]!r} is not finite as a double")
+    return value
+
+
+def _int64(text: str) -> int:
+    """Refuse integers beyond int64 before converting (a 5,000-digit integer would raise ValueError)."""
+    if len(text) > _INT64_DIGITS:
+        raise IntegerOutOfRange(f"integer of {len(text)} digits is outside int64")
+    value = int(text)
+    if not INT64_MIN <= value <= INT64_MAX:
+        raise IntegerOutOfRange(f"integer {text} is outside int64")
+    return value
 
 
 class Encoder:
