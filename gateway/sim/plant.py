@@ -467,6 +467,7 @@ class _ArmChain:
         finite-difference solver's 1e-7 left them). Roll and pitch follow.
         """
         x = list(x0)
+        prev: list[float] | None = None
         for _ in range(30):
             pos, yaw, jac = self.features(x)
             r = (target[0] - pos[0], target[1] - pos[1], target[2] - pos[2], wrap_angle(target[3] - yaw))
@@ -484,10 +485,22 @@ class _ArmChain:
             else:
                 y0, y1, y2, y3 = y
                 x_new = [xr + a * y0 + b * y1 + c * y2 + d * y3 for xr, a, b, c, d in zip(x_rest, j0, j1, j2, j3)]
-            done = max(map(abs, map(sub, x_new, x))) < 1e-8 and max(map(abs, r)) < 1e-9
+            step = list(map(sub, x_new, x))
+            if max(map(abs, step)) < 1e-8 and max(map(abs, r)) < 1e-9:
+                return x_new
+            # The minimum-norm condition converges linearly: each step is a nearly constant
+            # fraction rho of the last along the same line (alternating: rho < 0). Jump the rest
+            # of that geometric series (Aitken's extrapolation); the next Gauss-Newton step
+            # restores the constraint and is the one the stopping test judges.
+            if prev is not None:
+                dot = sum(map(mul, step, prev))
+                prev_sq = sum(map(mul, prev, prev))
+                rho = dot / prev_sq if prev_sq > 0.0 else 0.0
+                if -0.5 < rho < 0.5 and dot * dot > 0.81 * prev_sq * sum(map(mul, step, step)):
+                    gain = rho / (1.0 - rho)
+                    x_new = [v + gain * d for v, d in zip(x_new, step)]
+            prev = step
             x = x_new
-            if done:
-                break
         return x
 
 
