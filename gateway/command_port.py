@@ -184,8 +184,8 @@ class CommandPort:
                 return handled
             handled += 1
             if len(frames) != 2:
-                self._inbox.rejected["malformed"] += 1
-                self._log.warning("gateway.commands: dropped a %d-frame message (expected [identity, json])", len(frames))
+                self._inbox.reject("malformed", f"dropped a {len(frames)}-frame message (expected [identity, json])",
+                                   peer=frames[0].bytes.hex())
                 continue
             self._handle(frames[0].bytes, frames[1])
 
@@ -253,7 +253,8 @@ class CommandPort:
             "server_id": self.config.gateway_id, "session_id": None,
             "heartbeat_interval_ms": self.config.heartbeat_interval_ms})
         if not accepted:
-            self._log.warning("gateway.commands: refused hello from %s: %s", p["client_id"], reason)
+            self._inbox.rejection_log.warn("gateway.commands refused_hello", "gateway.commands: refused hello from %s: %s",
+                                           p["client_id"], reason)
             return
         if self._owner is None or self._owner.identity != identity:
             self._log.info("gateway.commands: %s (%s) now commands the robot%s", p["client_id"], p["software"],
@@ -270,7 +271,8 @@ class CommandPort:
                 self._log.warning("gateway.commands: link to %s closed; deadman open", self._owner.client_id)
                 self._drop_owner(f"the link to {self._owner.client_id} closed")
             elif ev.kind.startswith("handshake_failed"):
-                self._log.warning("gateway.commands: handshake failed (%s) on %s", ev.kind, ev.endpoint)
+                self._inbox.rejection_log.warn(f"gateway.commands {ev.kind}", "gateway.commands: handshake failed (%s) on %s",
+                                               ev.kind, ev.endpoint)
 
     def _drop_owner(self, why: str) -> None:
         self._owner = None
@@ -313,6 +315,9 @@ class CommandPort:
         return dict(self._inbox.rejected)
 
     def close(self) -> None:
+        inbox = getattr(self, "_inbox", None)
+        if inbox is not None:
+            inbox.flush_log()
         monitor = getattr(self, "_monitor", None)
         if monitor is not None:
             monitor.close()

@@ -2,8 +2,10 @@
 
 Bytes in, messages out, no sockets (the h11 shape): links call `Encoder.encode`
 before sending and `Inbox.accept` on what they receive. A bad frame from a peer is
-never a crash and never silently accepted: `Inbox` logs one line saying what was
-wrong and from whom, counts it by reason, and returns None.
+never a crash and never silently accepted: `Inbox` counts it by reason, logs a line saying
+what was wrong and from whom, and returns None. The log is rate-limited per link and reason
+(`RejectionLog`): the first rejection at once, then at most one summary line per 10 s with the
+count since, so a peer sending garbage in a loop cannot fill the disk; the counts stay exact.
 """
 
 from __future__ import annotations
@@ -172,13 +174,60 @@ def encode_message(msg: Message) -> bytes:
     return json.dumps(msg.to_dict(), separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
+REJECTION_LOG_INTERVAL_S = 10.0
+"""After the first logged rejection of a reason, at most one summary line per this many seconds."""
+
+
+class RejectionLog:
+    """Rate-limited warnings, one stream per key (a link's reason): the first line at once, then
+    at most one line per `interval_s` saying how many were not logged since. Why: every rejected
+    frame is counted, but a line per frame lets any peer that can reach a socket flood the log."""
+
+    def __init__(self, logger: logging.Logger, *, interval_s: float = REJECTION_LOG_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._logger = logger
+        self.interval_s = interval_s
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._unlogged: Counter[str] = Counter()
+        self.lines = 0
+
+    def warn(self, key: str, fmt: str, *args: object) -> bool:
+        """Log `fmt % args` unless `key` was logged less than `interval_s` ago; True if logged."""
+        now = self._clock()
+        last = self._last.get(key)
+        if last is not None and now - last < self.interval_s:
+            self._unlogged[key] += 1
+            return False
+        self._last[key] = now
+        self._emit(key, fmt, *args)
+        return True
+
+    def flush(self) -> None:
+        """One closing line per key with rejections not yet logged (e.g. when the link closes)."""
+        for key, n in list(self._unlogged.items()):
+            if n:
+                self._unlogged[key] = 0
+                self.lines += 1
+                self._logger.warning("%s: %d more not logged since the last line", key, n)
+
+    def _emit(self, key: str, fmt: str, *args: object) -> None:
+        n = self._unlogged.pop(key, 0)
+        more = (f" [{n} more {key} since the last line; logged at most every {self.interval_s:g} s]"
+                if n else "")
+        self.lines += 1
+        self._logger.warning(fmt + "%s", *args, more)
+
+
 class Inbox:
-    """Receive side of one link: decode, reject with one logged line, count by reason."""
+    """Receive side of one link: decode, count rejections by reason, log them rate-limited."""
 
     def __init__(self, link: str, *, max_bytes: int = MAX_MESSAGE_BYTES,
                  versions: tuple[int, ...] = SUPPORTED_VERSIONS,
                  expected: frozenset[str] | None = None,
-                 logger: logging.Logger = log) -> None:
+                 logger: logging.Logger = log,
+                 log_interval_s: float = REJECTION_LOG_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.link = link
         self.max_bytes = max_bytes
         self.versions = versions
@@ -187,7 +236,7 @@ class Inbox:
         self.accepted = 0
         self.last_error: ProtocolError | None = None
         """Why the latest rejected frame was rejected (a link may answer some, e.g. a hello of another version)."""
-        self._log = logger
+        self.rejection_log = RejectionLog(logger, interval_s=log_interval_s, clock=clock)
 
     def accept(self, data: bytes, peer: str = "?") -> Message | None:
         self.last_error = None
@@ -197,16 +246,20 @@ class Inbox:
                 raise UnexpectedType(f"type {msg.type!r} is not expected on link {self.link}")
         except ProtocolError as exc:
             self.last_error = exc
-            self.rejected[exc.reason] += 1
-            self._log.warning("%s: rejected message from %s (%s): %s", self.link, peer, exc.reason, exc)
+            self.reject(exc.reason, str(exc), peer)
             return None
         self.accepted += 1
         return msg
 
     def reject(self, reason: str, detail: str, peer: str = "?") -> None:
-        """Count and log a frame the link refused before decoding (e.g. wrong frame count)."""
+        """Count and (rate-limited) log a frame refused, also one refused before decoding (wrong frame count)."""
         self.rejected[reason] += 1
-        self._log.warning("%s: rejected message from %s (%s): %s", self.link, peer, reason, detail)
+        self.rejection_log.warn(f"{self.link} {reason}", "%s: rejected message from %s (%s): %s",
+                                self.link, peer, reason, detail[:200])
+
+    def flush_log(self) -> None:
+        """Log the rejections not yet logged (call when the link closes)."""
+        self.rejection_log.flush()
 
     @property
     def rejected_total(self) -> int:

@@ -36,7 +36,7 @@ frame ``[envelope JSON]`` (the ROUTER sees ``[identity, json]``).
 Size limit: MAXMSGSIZE is a transport guard against memory exhaustion, set to
 ``TRANSPORT_MAX_BYTES`` = 4 x MAX_MESSAGE_BYTES. libzmq answers a frame above MAXMSGSIZE by
 disconnecting the peer without telling anyone why, so the guard sits above the codec's
-limit: a frame between the two reaches ``codec.Inbox`` and is rejected with one logged line
+limit: a frame between the two reaches ``codec.Inbox`` and is rejected with a (rate-limited) logged line
 naming the sender and counted as "oversized", and only a grossly oversized frame costs the
 sender its connection (which it re-establishes by itself).
 """

@@ -84,3 +84,130 @@ def test_non_finite_frames_on_the_real_request_socket_are_counted_and_a_headset_
         raw.close(0)
         ctx.term()
         link.close()
+
+
+# ---------------------------------------------------------------------------- no log floods
+
+def test_rejection_log_says_the_first_then_one_summary_per_interval_with_the_count_since(caplog):
+    now = [100.0]
+    inbox = Inbox("headset.requests", clock=lambda: now[0], log_interval_s=10.0)
+    caplog.set_level(logging.WARNING, logger="comanip.protocols")
+    for _ in range(500):
+        inbox.accept(b"garbage", "peer-a")
+    inbox.accept(envelope('{"ping_id":1,"t1_ns":5}', stamp="1e400"), "peer-b")
+    assert [r.getMessage().split(": rejected")[0] for r in caplog.records] == ["headset.requests"] * 2
+    now[0] += 9.9
+    inbox.accept(b"garbage", "peer-a")
+    assert len(caplog.records) == 2
+    now[0] += 0.1
+    inbox.accept(b"garbage", "peer-c")
+    summary = caplog.records[-1].getMessage()
+    assert len(caplog.records) == 3 and "peer-c" in summary and "[500 more headset.requests malformed" in summary
+    for _ in range(7):
+        inbox.accept(b"garbage", "peer-a")
+    inbox.flush_log()
+    assert "headset.requests malformed: 7 more not logged" in caplog.records[-1].getMessage()
+    assert dict(inbox.rejected) == {"malformed": 509, "non_finite": 1} and inbox.rejection_log.lines == 4
+
+
+def hostile_frames(n: int) -> list[list[bytes]]:
+    """n frames of every kind a fuzzer sends: random bytes, truncated JSON, non-finite numbers, wrong part
+    counts, unknown types, wrong versions, deep nesting, valid envelope with an invalid payload."""
+    import random
+    rnd = random.Random(14)
+    good = envelope('{"ping_id":1,"t1_ns":5}').decode()
+    kinds = [
+        lambda: [rnd.randbytes(rnd.randrange(1, 64))],
+        lambda: [good[:rnd.randrange(1, len(good) - 1)].encode()],
+        lambda: [envelope('{"ping_id":1,"t1_ns":5}', stamp="1e400")],
+        lambda: [b"a", b"b"],
+        lambda: [envelope("{}", "no_such_type")],
+        lambda: [good.replace('"version":1', '"version":9').encode()],
+        lambda: [b"[" * 5000],
+        lambda: [envelope('{"ping_id":"x","t1_ns":5}')],
+    ]
+    return [kinds[i % len(kinds)]() for i in range(n)]
+
+
+def flood(sock: zmq.Socket, frames: list[list[bytes]], counted: callable, service: callable) -> None:
+    """Send in batches under the HWM and let the receiver count each batch (one thread, real sockets)."""
+    deadline = time.monotonic() + 20 * WAIT_S
+    for start in range(0, len(frames), 200):
+        for parts in frames[start:start + 200]:
+            sock.send_multipart(parts)
+        while counted() < min(start + 200, len(frames)):
+            assert time.monotonic() < deadline, f"only {counted()} of {start + 200} frames counted"
+            service()
+
+
+def warning_lines(caplog) -> int:
+    return sum(1 for r in caplog.records if r.levelno >= logging.WARNING)
+
+
+N_FLOOD = 10_000
+REASONS = 8  # the kinds in hostile_frames, each one reason
+
+
+def test_ten_thousand_hostile_frames_at_the_headset_link_log_a_bounded_number_of_lines(caplog):
+    caplog.set_level(logging.INFO)
+    link = HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0))
+    ctx = zmq.Context()
+    raw = make_socket(ctx, zmq.DEALER, REQUEST_OPTIONS)
+    raw.connect(connect_url(HOST, link.request_port))
+    sim = HeadsetSim(HOST, link.stream_port, link.request_port, client_id="headset-1")
+    try:
+        t0 = time.monotonic()
+        flood(raw, hostile_frames(N_FLOOD), lambda: link.stats().rejected_total, lambda: link.poll(5))
+        elapsed = time.monotonic() - t0
+        assert link.stats().rejected == {"malformed": 4 * N_FLOOD // 8, "non_finite": N_FLOOD // 8,
+                                         "unknown_type": N_FLOOD // 8, "wrong_version": N_FLOOD // 8,
+                                         "invalid_payload": N_FLOOD // 8}
+        # per reason: the first line, then at most one per 10 s of the flood
+        assert warning_lines(caplog) <= REASONS * (2 + elapsed / 10.0)
+        sim.connect()
+        deadline = time.monotonic() + WAIT_S
+        events = []
+        while not any(isinstance(e, HeadsetConnected) for e in events):
+            assert time.monotonic() < deadline, "the legitimate headset was not welcomed after the flood"
+            events += link.poll(2)
+            sim.step(2)
+        assert link.is_live("headset-1") and sim.welcomed
+    finally:
+        sim.close(goodbye=False)
+        raw.close(0)
+        ctx.term()
+        link.close()
+
+
+def test_ten_thousand_hostile_frames_at_the_gateway_command_port_log_a_bounded_number_of_lines(caplog):
+    from gateway.command_port import CommandPort, PortConfig
+    from protocols.codec import Encoder
+    caplog.set_level(logging.INFO)
+    port = CommandPort(PortConfig(command_port=0, state_port=0))
+    ctx = zmq.Context()
+    raw = make_socket(ctx, zmq.DEALER, REQUEST_OPTIONS)
+    raw.connect(connect_url(HOST, port.command_port))
+    server = make_socket(ctx, zmq.DEALER, REQUEST_OPTIONS)
+    server.connect(connect_url(HOST, port.command_port))
+    try:
+        t0 = time.monotonic()
+        flood(raw, hostile_frames(N_FLOOD), lambda: sum(port.rejected.values()), lambda: port.service(0.005))
+        elapsed = time.monotonic() - t0
+        assert port.rejected == {"malformed": 4 * N_FLOOD // 8, "non_finite": N_FLOOD // 8,
+                                 "unknown_type": N_FLOOD // 8, "wrong_version": N_FLOOD // 8,
+                                 "invalid_payload": N_FLOOD // 8}
+        assert warning_lines(caplog) <= REASONS * (2 + elapsed / 10.0)
+        server.send(Encoder().encode("hello", {"client_id": "experiment-server", "role": "experiment_server",
+                                               "min_version": 1, "max_version": 1, "software": "test"}))
+        deadline = time.monotonic() + WAIT_S
+        while not server.poll(0):
+            assert time.monotonic() < deadline, "no welcome after the flood"
+            port.service(0.005)
+        welcome = json.loads(server.recv())
+        assert welcome["type"] == "welcome" and welcome["payload"]["accepted"], welcome
+        assert port.owner == "experiment-server"
+    finally:
+        raw.close(0)
+        server.close(0)
+        port.close()
+        ctx.term()

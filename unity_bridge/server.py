@@ -343,6 +343,7 @@ class HeadsetLink:
         if self._closed:
             return
         self._closed = True
+        self._inbox.flush_log()
         self._close_sockets()
 
     def __enter__(self) -> HeadsetLink:
@@ -451,7 +452,8 @@ class HeadsetLink:
             reason = (f"no common protocol version: client speaks {p['min_version']}..{p['max_version']}, "
                       f"server speaks {list(SUPPORTED_VERSIONS)}")
             self._send_identity(identity, None, "welcome", self._welcome(False, None, reason))
-            log.warning("headset link: refused hello from %s: %s", cid, reason)
+            self._inbox.rejection_log.warn(f"{REQUEST_LINK} refused_hello", "headset link: refused hello from %s: %s",
+                                           cid, reason)
             events.append(HeadsetRefused(cid, reason))
             return
         old = self._clients.get(cid)
