@@ -32,6 +32,7 @@ By default a thread runs the nodes on the real clock; ``start(threaded=False)`` 
 
 from __future__ import annotations
 
+import inspect
 import queue
 import struct
 import threading
@@ -53,6 +54,19 @@ _UNDECODABLE = object()  # a frame too short for its command: ignored, as the fi
 COUNTS_PER_TURN = 8192  # a CUI AMT102-style encoder at its default CPR
 CALIBRATION_S = 0.2  # how long a requested calibration state lasts before IDLE
 BUS_VOLTAGE = 24.0
+
+
+_MESSAGE_FIELDS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
+                   "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+
+
+def _keyword_message(*values: object) -> can.Message:
+    return can.Message(**dict(zip(_MESSAGE_FIELDS, values)))  # type: ignore[arg-type]
+
+
+# Positional arguments cost half of keywords; used only while can.Message takes them in this order.
+_message = (can.Message if tuple(inspect.signature(can.Message).parameters)[:len(_MESSAGE_FIELDS)] == _MESSAGE_FIELDS
+            else _keyword_message)
 
 
 class SimulatorBus(VirtualBus):
@@ -85,11 +99,8 @@ class SimulatorBus(VirtualBus):
         for bus_queue in self.channel:
             if bus_queue is self.queue and not self.receive_own_messages:
                 continue
-            copy = can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=is_extended_id,
-                               is_remote_frame=is_remote_frame, is_error_frame=is_error_frame,
-                               channel=self.channel_id, dlc=dlc, data=bytearray(data), is_fd=is_fd,
-                               is_rx=bus_queue is not self.queue, bitrate_switch=bitrate_switch,
-                               error_state_indicator=error_state_indicator)
+            copy = _message(timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, self.channel_id,
+                            dlc, bytearray(data), is_fd, bus_queue is not self.queue, bitrate_switch, error_state_indicator)
             try:
                 bus_queue.put(copy, block=True, timeout=timeout)
             except queue.Full:
