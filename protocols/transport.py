@@ -23,7 +23,9 @@ Public API
                               whose ZAP domain is `domain` (``make_socket(..., zap_domain=domain)``).
 ``AllowListAuthenticator``    ZAP handler (a ``zmq.auth.thread.ThreadAuthenticator``) accepting only
                               client keys found in a directory, re-read at every handshake; every
-                              refusal is logged with the key and the peer address, and counted.
+                              refusal is logged with the key and the peer address, and counted. An
+                              accepted key's ZAP User-Id (``frame.get("User-Id")`` on each message)
+                              is its file's stem, the one client_id that key may claim.
 ``SocketMonitor``             non-blocking reader of a socket's monitor events (ACCEPTED,
                               HANDSHAKE_SUCCEEDED, HANDSHAKE_FAILED_*, DISCONNECTED) as ``LinkEvent``.
 ``frame_fd(frame)``           the connection (file descriptor) a received frame came in on, which
@@ -51,11 +53,12 @@ from pathlib import Path
 
 import zmq
 import zmq.auth
+import zmq.utils.z85
 from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils.monitor import recv_monitor_message
 
 from protocols.codec import MAX_MESSAGE_BYTES
-from protocols.keys import load_public_key, load_secret_certificate
+from protocols.keys import allowed_keys, load_public_key, load_secret_certificate
 from protocols.links import is_loopback_host
 
 log = logging.getLogger("comanip.transport")
@@ -236,6 +239,7 @@ class AllowListAuthenticator(ThreadAuthenticator):
         self.accepted = 0
         self.refusals: list[tuple[str, str]] = []  # (z85 key, peer address), newest last, bounded
         self._last_logged: dict[str, tuple[float, int]] = {}
+        self._names: dict[bytes, str] = {}  # z85 key -> the stem of the .key file that let it in
 
     def add_domain(self, domain: str, allowed_clients_dir: Path) -> None:
         self._dirs[domain] = Path(allowed_clients_dir)
@@ -246,19 +250,28 @@ class AllowListAuthenticator(ThreadAuthenticator):
         self._address = msg[3].decode("utf-8", "replace") if len(msg) > 3 else "?"
         await super().handle_zap_message(msg)
 
+    def curve_user_id(self, client_public_key: bytes) -> str:
+        """The ZAP User-Id of an accepted key: the name of its allow-list file (`comanip keys NAME`
+        writes NAME.key), which libzmq then attaches to every message of that connection
+        (``frame.get("User-Id")``), so a link can hold a key to the one client_id it was issued for."""
+        z85 = zmq.utils.z85.encode(client_public_key)
+        with self._lock:
+            return self._names.get(z85, z85.decode("ascii"))
+
     def callback(self, domain: str, key: bytes) -> bool:
         """Called by the ZAP thread with the client's Z85 public key."""
         directory = self._dirs.get(domain)
-        allowed = set()
+        allowed: dict[bytes, str] = {}
         if directory is not None:
             try:
-                allowed = set(zmq.auth.load_certificates(directory))
+                allowed = allowed_keys(directory)
             except (OSError, ValueError) as exc:
                 self._logger.error("CURVE: cannot read allow-list %s: %s", directory, exc)
         z85 = key.decode("ascii", "replace")
         with self._lock:
             if key in allowed:
                 self.accepted += 1
+                self._names[key] = allowed[key]
                 return True
             self.refused += 1
             self.refusals = [*self.refusals[-31:], (z85, self._address)]

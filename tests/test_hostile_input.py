@@ -211,3 +211,55 @@ def test_ten_thousand_hostile_frames_at_the_gateway_command_port_log_a_bounded_n
         server.close(0)
         port.close()
         ctx.term()
+
+
+# ---------------------------------------------------------------------------- a key speaks for one headset
+
+def pump_until(link: HeadsetLink, sims: list[HeadsetSim], events: list, cond, what: str):
+    deadline = time.monotonic() + WAIT_S
+    while not cond():
+        assert time.monotonic() < deadline, f"gave up waiting for {what}; events: {events}"
+        events += link.poll(2)
+        for s in sims:
+            s.step(2)
+
+
+def test_a_curve_key_can_say_hello_only_as_the_client_id_it_was_issued_for(tmp_path, caplog):
+    from protocols.keys import create_keypair
+    from protocols.transport import CurveClientKeys
+    from unity_bridge.server import HeadsetDropped, HeadsetRefused
+    caplog.set_level(logging.WARNING, logger="comanip.unity_bridge")
+    create_keypair(tmp_path, "server")
+    for name in ("headset-1", "headset-2"):
+        create_keypair(tmp_path / "clients", name)
+
+    def client_keys(name: str) -> CurveClientKeys:
+        return CurveClientKeys.load(tmp_path / f"clients/{name}.key_secret", tmp_path / "server.key")
+
+    link = HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0, curve="on", keys_dir=tmp_path))
+    real = HeadsetSim(HOST, link.stream_port, link.request_port, client_id="headset-1", keys=client_keys("headset-1"))
+    impostor = HeadsetSim(HOST, link.stream_port, link.request_port, client_id="headset-1",
+                          keys=client_keys("headset-2"))
+    honest_2 = HeadsetSim(HOST, link.stream_port, link.request_port, client_id="headset-2",
+                          keys=client_keys("headset-2"))
+    sims = [real, impostor, honest_2]
+    events: list = []
+    try:
+        real.connect()
+        pump_until(link, [real], events, lambda: real.welcomed, "the real headset-1 welcomed")
+        impostor.connect()
+        pump_until(link, sims[:2], events, lambda: impostor.welcome is not None, "an answer to the impostor")
+        assert not impostor.welcomed and not impostor.welcome.payload["accepted"]
+        assert impostor.welcome.payload["reason"].startswith("key_mismatch")
+        assert "'headset-2'" in impostor.welcome.payload["reason"]
+        assert any(isinstance(e, HeadsetRefused) and e.client_id == "headset-1" for e in events)
+        assert not any(isinstance(e, HeadsetDropped) for e in events), events
+        assert link.is_live("headset-1") and link.stats().rejected["key_mismatch"] >= 1
+        assert [r for r in caplog.records if "key_mismatch" in r.getMessage()][:1], "the refusal is logged"
+        honest_2.connect()  # the same key under its own name is welcome
+        pump_until(link, sims, events, lambda: honest_2.welcomed, "headset-2 as itself")
+        assert link.is_live("headset-1") and link.is_live("headset-2")
+    finally:
+        for s in sims:
+            s.close(goodbye=False)
+        link.close()

@@ -100,7 +100,8 @@ class HeadsetRejoined:
 
 @dataclass(frozen=True, slots=True)
 class HeadsetRefused:
-    """A hello was refused (no common protocol version)."""
+    """A hello was refused: no common protocol version, or (under CURVE) a client_id that is not
+    the one its key was issued for (reason starts with "key_mismatch")."""
 
     client_id: str
     reason: str
@@ -418,6 +419,8 @@ class HeadsetLink:
         if self._tap:
             self._tap("in", peer, msg)
         if msg.type == "hello":
+            if self._auth is not None and not self._key_matches(identity, frames[1], msg, events):
+                return
             self._on_hello(identity, frame_fd(frames[1]), msg, t_recv_ns, events)
             return
         if client is None or not client.live:
@@ -476,6 +479,23 @@ class HeadsetLink:
         log.info("headset link: %s %s (%s, protocol %d)", cid, "rejoined" if old else "connected",
                  p["software"], version)
         events.append(HeadsetRejoined(cid) if old else HeadsetConnected(cid))
+
+    def _key_matches(self, identity: bytes, frame: zmq.Frame, msg: Message, events: list[HeadsetEvent]) -> bool:
+        """Under CURVE a key speaks for one headset: the client_id its allow-list file is named after.
+        A hello naming another is refused (and the headset of that name, if running, is left alone)."""
+        cid = msg.payload["client_id"]
+        try:
+            key_name = frame.get("User-Id")
+        except zmq.ZMQError:
+            key_name = None
+        if key_name == cid:
+            return True
+        reason = (f"key_mismatch: this connection's CURVE key is allowed as {key_name!r}, "
+                  f"not as {cid!r} (the allow-list file name is the client_id)")
+        self._send_identity(identity, None, "welcome", self._welcome(False, None, reason[:256]))
+        self._inbox.reject("key_mismatch", f"hello refused: {reason}", cid)  # counted in stats().rejected
+        events.append(HeadsetRefused(cid, reason))
+        return False
 
     def _refuse_foreign_hello(self, identity: bytes, data: bytes, events: list[HeadsetEvent]) -> None:
         """A hello in another protocol version still deserves an answer saying why not."""
