@@ -6,6 +6,7 @@ fresh install never listens on the network; binding elsewhere turns CURVE on.
 
 from __future__ import annotations
 
+import ipaddress
 from dataclasses import dataclass
 
 HEADSET_STREAM_PORT = 5560     # server XPUB -> headset SUB: goal, CMO, prompts, state
@@ -29,7 +30,7 @@ class Endpoint:
 
     @property
     def is_loopback(self) -> bool:
-        return self.host in ("127.0.0.1", "localhost", "::1") or self.host.startswith("127.")
+        return is_loopback_host(self.host)
 
 
 def parse_endpoint(text: str, default_port: int) -> Endpoint:
@@ -44,8 +45,51 @@ def parse_endpoint(text: str, default_port: int) -> Endpoint:
         raise ValueError(f"bad endpoint {text!r}: expected host[:port]") from None
 
 
+def bound_address(host: str) -> str | None:
+    """The IP address libzmq binds for `host`, or None if it cannot bind it here.
+
+    libzmq takes an interface name before an IP literal (an interface may be named `127.9`), resolves
+    names, and reads `127.9` as 127.0.0.9: rather than guess its rules, let it bind a throwaway
+    socket on a free port and read the address it chose (ZMQ_LAST_ENDPOINT)."""
+    import zmq  # here, not at import: the rest of this module is plain data
+
+    text = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not text or text == "*":
+        return "0.0.0.0"
+    ctx = zmq.Context(io_threads=1)
+    sock = ctx.socket(zmq.ROUTER)
+    try:
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.IPV6, 1 if ":" in text else 0)
+        sock.bind(f"tcp://{text}:0")
+        endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+    except zmq.ZMQError:
+        return None
+    finally:
+        sock.close(0)
+        ctx.term()
+    return endpoint.removeprefix("tcp://").rsplit(":", 1)[0].strip("[]")
+
+
 def is_loopback_host(host: str) -> bool:
-    return Endpoint(host, 0).is_loopback
+    """True only if `host` provably binds to a loopback address on this machine.
+
+    Anything else — the wildcard, a routable address, a name that does not resolve here, an interface
+    whose address is not loopback — is off loopback, where CURVE is required."""
+    text = host.strip()
+    try:
+        literal = ipaddress.ip_address(text[1:-1] if text.startswith("[") and text.endswith("]") else text)
+    except ValueError:
+        literal = None
+    if literal is not None and not literal.is_loopback:
+        return False  # off loopback whatever an interface of that name would bind: no need to bind it
+    address = bound_address(text)
+    if address is None:
+        return False
+    try:
+        return ipaddress.ip_address(address.split("%", 1)[0]).is_loopback
+    except ValueError:
+        return False
 
 
 @dataclass(frozen=True, slots=True)

@@ -263,3 +263,32 @@ def test_a_curve_key_can_say_hello_only_as_the_client_id_it_was_issued_for(tmp_p
         for s in sims:
             s.close(goodbye=False)
         link.close()
+
+
+# ---------------------------------------------------------------------------- loopback is what libzmq binds
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "::1", "[::1]", "localhost", "127.0.0.9", "lo"])
+def test_hosts_that_bind_to_loopback_are_loopback(host):
+    from protocols.links import bound_address, is_loopback_host
+    from protocols.transport import curve_required
+    assert is_loopback_host(host) and not curve_required(host, "auto")
+    assert bound_address(host) in ("127.0.0.1", "127.0.0.9", "::1")
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "*", "::", "203.0.113.7", "192.168.1.20", "fd00::99",
+                                  "no-such-host.invalid", "no-such-interface9", "127.0.0.1.5"])
+def test_anything_not_provably_loopback_is_off_loopback_and_needs_curve(host):
+    from protocols.links import is_loopback_host
+    from protocols.transport import curve_required
+    from unity_bridge.config import ConfigError
+    assert not is_loopback_host(host) and curve_required(host, "auto")
+    with pytest.raises(ConfigError, match="CURVE is required"):
+        HeadsetLinkConfig(host=host).server_keys()
+
+
+def test_a_name_that_looks_like_loopback_is_judged_on_the_address_libzmq_picks():
+    """`127.9` is 127.0.0.9 to libzmq (inet_aton), an interface of that name would win; either way the
+    decision is the address bound, not the spelling (a string test would also pass 127.evil.example)."""
+    from protocols.links import bound_address, is_loopback_host
+    assert bound_address("127.9") == "127.0.0.9" and is_loopback_host("127.9")
+    assert not is_loopback_host("127.evil.invalid")
