@@ -269,6 +269,20 @@ def test_steer_rate_limit_and_cosine_compensation() -> None:
     assert m.wheel_speed == pytest.approx(0.4 * math.cos(math.pi / 2 - 0.1 * math.pi))
 
 
+def test_nearest_heading_is_the_min_with_its_tie_rule() -> None:
+    """The module's choice: nearest angle, then the wheel's direction kept, then the first (ties exact)."""
+    from gateway.kinematics.swerve import _nearest
+
+    rng = np.random.default_rng(3)
+    for _ in range(5000):
+        candidates = [(float(rng.choice([rng.uniform(-7, 7), 1.0, -1.0, 0.5, math.nan])), float(rng.choice([1.0, -1.0, 0.0])))
+                      for _ in range(int(rng.integers(1, 6)))]
+        ref = float(rng.choice([0.0, 0.75, 1.0, math.nan, rng.uniform(-3, 3)]))
+        assert _nearest(candidates, ref) is min(candidates, key=lambda c: (abs(c[0] - ref), c[1] < 0))
+    with pytest.raises(ValueError):
+        _nearest([], 0.0)
+
+
 def test_equivalent_headings_inside_limits() -> None:
     got = equivalent_headings(0.5, 0.3, -math.pi, math.pi)
     assert got == [(pytest.approx(0.5 - math.pi), -0.3), (0.5, 0.3)]

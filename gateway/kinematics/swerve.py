@@ -110,7 +110,7 @@ def inverse_kinematics(twist: Twist2D, geometry: SwerveGeometry) -> list[tuple[f
 
 def desaturate(speeds: Sequence[float], s_max: float) -> tuple[list[float], float]:
     """Scale all speeds by one factor so none exceeds s_max; returns (speeds, factor)."""
-    peak = max((abs(s) for s in speeds), default=0.0)
+    peak = max(map(abs, speeds), default=0.0)
     scale = 1.0 if peak <= s_max else s_max / peak
     return [s * scale for s in speeds], scale
 
@@ -166,6 +166,21 @@ def forward_kinematics(steer_angles: Sequence[float], wheel_speeds: Sequence[flo
         raise ValueError(f"forward_kinematics needs {len(geometry.modules)} modules' angles and speeds, got {len(vec) // 2}")
     v_x, v_y, omega = (_fk_matrix(geometry) @ np.array(vec)).tolist()
     return Twist2D(v_x, v_y, omega)
+
+
+def _nearest(candidates: list[tuple[float, float]], reference: float) -> tuple[float, float]:
+    """The (angle, speed) nearest ``reference``; on a tie the one that keeps the wheel's direction,
+    then the first: ``min(candidates, key=lambda c: (abs(c[0] - reference), c[1] < 0))`` without
+    a key tuple per candidate (same order, NaN included)."""
+    if not candidates:
+        raise ValueError("no heading of the module lies inside its steering limits")
+    best = candidates[0]
+    best_d, best_reversed = abs(best[0] - reference), best[1] < 0
+    for c in candidates[1:]:
+        d, reversed_ = abs(c[0] - reference), c[1] < 0
+        if d < best_d or (d == best_d and reversed_ < best_reversed):
+            best, best_d, best_reversed = c, d, reversed_
+    return best
 
 
 def to_odrive(command: SwerveCommand, geometry: SwerveGeometry) -> tuple[OdriveSetpoint, ...]:
@@ -305,8 +320,8 @@ class SwerveDrive:
             self._unwinding.pop(i, None)
             candidates = equivalent_headings(heading, speed, g.steer_min, g.steer_max)
             # Nearest first; on a tie keep the wheel's direction rather than reverse it.
-            best = min(candidates, key=lambda c: (abs(c[0] - theta), c[1] < 0))
+            best = _nearest(candidates, theta)
             if speed < g.unwind_speed and abs(best[0] - g.steer_mid) > g.unwind_angle:
-                best = min(candidates, key=lambda c: (abs(c[0] - g.steer_mid), c[1] < 0))
+                best = _nearest(candidates, g.steer_mid)
             out.append(best)
         return out
