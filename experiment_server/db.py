@@ -25,7 +25,7 @@ import sqlite3
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PureWindowsPath
 from typing import Any
 
 from experiment_server.session import (
@@ -70,7 +70,7 @@ CREATE TABLE IF NOT EXISTS sessions (
     participant_id TEXT NOT NULL REFERENCES participants ON DELETE CASCADE,
     study_name     TEXT NOT NULL,
     study_version  INTEGER NOT NULL,
-    study_file     TEXT NOT NULL,                   -- path as given when the session was made
+    study_file     TEXT NOT NULL,                   -- the study file's name only (a path may hold a user name)
     study_sha256   TEXT NOT NULL,
     study_text     TEXT NOT NULL,                   -- the study file itself: resume uses this copy
     time_scale     REAL NOT NULL,
@@ -334,7 +334,9 @@ class StudyDb:
     def create_session(self, *, session_id: str, participant_id: str, study_name: str, study_version: int,
                        study_file: str, study_sha256: str, study_text: str, time_scale: float,
                        plan: dict[str, Any], plan_seed: str, snapshot: dict[str, Any], utc: str) -> None:
-        """The session and its whole plan, in one transaction, before anything runs."""
+        """The session and its whole plan, in one transaction, before anything runs. Of the study
+        file only its name is kept (with its SHA-256 and text): its path may name the operator."""
+        study_file = PureWindowsPath(study_file).name  # splits on / and on backslash alike
         with self.transaction() as tx:
             tx.execute(
                 "INSERT INTO sessions (session_id, participant_id, study_name, study_version, study_file, "
