@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -276,7 +275,9 @@ def _serve(args: argparse.Namespace) -> int:
     out = print
     out(f"session {session.session_id} participant {session.participant_id} "
         f"({'resuming at ' + session.row.state if session.row.steps else 'new'}); data in {args.data}")
-    hosts = {"experiment_server": os.environ.get("COMANIP_HOST_NAME", socket.gethostname()),
+    from experiment_server.recording.manifest import machine_label
+
+    hosts = {"experiment_server": machine_label(),
              "headset_link": f"{args.host}:{args.headset_stream_port}",
              "gateway": f"{args.gateway}:{args.gateway_command_port}"}
     recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live, hosts=hosts,

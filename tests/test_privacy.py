@@ -50,3 +50,18 @@ def test_the_study_file_is_stored_by_name_not_by_its_path(tmp_path):
     finally:
         db.close()
     assert PLANTED not in every_text_in(next(data.glob("*.db")))
+
+
+def test_the_machine_is_a_label_in_the_record_never_its_host_name(monkeypatch):
+    """A host name may name a person ("janes-laptop"): the manifest gets a digest, or the lab's chosen device name."""
+    import socket
+
+    from experiment_server.recording.manifest import machine_label
+
+    monkeypatch.delenv("COMANIP_HOST_NAME", raising=False)
+    monkeypatch.setattr(socket, "gethostname", lambda: "janes-laptop")
+    label = machine_label()
+    assert label.startswith("host-") and "jane" not in label
+    assert machine_label() == label  # the same machine, the same label across sessions
+    monkeypatch.setenv("COMANIP_HOST_NAME", "operator-pc-2")
+    assert machine_label() == "operator-pc-2"

@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -38,6 +37,7 @@ from typing import IO, Any
 
 import zmq
 
+from experiment_server.recording.manifest import machine_label
 from experiment_server.recording.topics import topic_for
 from experiment_server.recording.worker import encode_batch, encode_control, encode_frame
 from experiment_server.runner import NullRecorder
@@ -102,7 +102,7 @@ class FolderRecorder(NullRecorder):
             "folder": str(session.folder), "session_id": session.session_id,
             "participant_id": session.participant_id, "endpoint": self.endpoint, "resumed": resumed,
             "study_path": str(self._study_path),
-            "hosts": hosts or {"experiment_server": socket.gethostname()},
+            "hosts": hosts or {"experiment_server": machine_label()},
             "seeds": {"study_seed": session.study.seed, "plan_seed": getattr(session.row, "plan_seed", None)},
             "manifest": dict(manifest_extra or {}), "live": live, "rerun_rate_hz": rerun_rate_hz,
             "flush_interval_s": flush_interval_s, "capacity": capacity,
@@ -300,7 +300,7 @@ class FolderRecorder(NullRecorder):
             manifest = build_manifest(
                 session_id=s.session_id, participant_id=s.participant_id, study_path=self._study_path,
                 seeds={"study_seed": s.study.seed, "plan_seed": getattr(s.row, "plan_seed", None)},
-                hosts={"experiment_server": socket.gethostname()}, clock_offsets=self.clock_offsets,
+                hosts={"experiment_server": machine_label()}, clock_offsets=self.clock_offsets,
                 extra={"files": {"mcap": MCAP_NAME, "rrd": RRD_NAME, "plan": "plan.json"},
                        "recording": {**self.stats(), "messages_flushed_before_stop": self.flushed,
                                      "recorder_exit_status": code}})

@@ -1,14 +1,17 @@
 """Provenance manifest of a session folder: what produced these files, from what, with which seeds.
 
 Written at session start and rewritten at the end (with the clock offsets seen), atomically, so a
-crash never leaves a half-written manifest. Hosts are the machine names and the link endpoints
-(set COMANIP_HOST_NAME to record a device name instead of the machine's); never user accounts.
+crash never leaves a half-written manifest. Hosts are the link endpoints and a label for the
+machine: a digest of its host name (the same PC gets the same label, and a host name that names a
+person never reaches the record), or the device name set in COMANIP_HOST_NAME; never user accounts.
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
 import platform
+import socket
 import subprocess
 import sys
 import time
@@ -19,6 +22,15 @@ from typing import Any
 from experiment_server.sessions import write_json_atomic
 
 MANIFEST_NAME = "manifest.json"
+
+
+def machine_label() -> str:
+    """This machine in a record: COMANIP_HOST_NAME if the lab set one, else `host-` + 10 hex digits of
+    the SHA-256 of the host name (stable per machine, not reversible to a name like "janes-laptop")."""
+    chosen = os.environ.get("COMANIP_HOST_NAME", "").strip()
+    if chosen:
+        return chosen[:64]
+    return "host-" + hashlib.sha256(socket.gethostname().encode("utf-8")).hexdigest()[:10]
 
 
 def _git_commit(repo: Path) -> str | None:
