@@ -18,7 +18,8 @@ demo. A rule fires its action when its condition holds, `after_s` seconds after 
 began, at most once per situation (if the action is refused it may fire again `retry_s` later).
 A `gateway` rule fires again every `retry_s` while its condition holds, because whether the
 gateway did it is known only from its state later (e.g. `clear_estop` refused while the base
-still rolls).
+still rolls); as an operator would, no gateway command is sent while the last one is unanswered
+(the link answers every command: the gateway's ack, or "no ack" once it gave up).
 Because rules look at the session and not at a position in a list, the same script drives a
 session that was killed and resumed::
 
@@ -118,6 +119,8 @@ def describe_answer(answer: Mapping[str, Any]) -> str:
     """The gateway's answer to an operator command, verbatim."""
     if answer["ok"]:
         return f"gateway {answer['command']}: done (supervisor {answer['supervisor']})"
+    if answer["supervisor"] == "UNKNOWN":  # the link gave up: nothing came back, however often it was sent
+        return f"gateway {answer['command']}: no answer from the gateway ({answer['reason']}); is it running?"
     reason = answer["reason"] if answer["reason"].startswith("refused") else f"refused: {answer['reason']}"
     return f"gateway {answer['command']}: {reason} (supervisor {answer['supervisor']})"
 
@@ -127,6 +130,10 @@ class _Answers:
 
     def __init__(self) -> None:
         self._seen: int | None = None
+
+    @property
+    def seen(self) -> int:
+        return self._seen or 0
 
     def new(self, view: RunnerView) -> str | None:
         n, answer = view.gateway_answer
@@ -198,16 +205,21 @@ class ScriptedOperator:
         self._out = off_loop(out)
         self._last: Rule | None = None
         self._answers = _Answers()
+        self._awaiting: int | None = None  # answers seen when our last gateway command was sent
 
     def poll(self, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
         now = self._clock()
         said = self._answers.new(view)
         if said is not None and self._out is not None:
             self._out(f"script: {said}")
+        if self._awaiting is not None and view.gateway_answer[0] > self._awaiting:
+            self._awaiting = None
         sit = _situation(view)
         for rule in self.rules:
             if rule.once and rule.fired:
                 continue
+            if rule.do == "gateway" and self._awaiting is not None:
+                continue  # as an operator does: wait for the gateway's answer before the next command
             if not rule.matches(view):
                 rule._situation = None
                 continue
@@ -227,6 +239,8 @@ class ScriptedOperator:
     def result(self, action: str, step: Step, args: Mapping[str, Any] | None = None) -> None:
         if self._out is not None:
             self._out(f"script: {describe_result(action, args or {}, step)}")
+        if action == "gateway" and step.accepted:
+            self._awaiting = self._answers.seen  # the link always answers: the gateway's ack, or none came
         if not step.accepted and self._last is not None:
             self._last._done_for = None  # may fire again after retry_s
             self._last._next_try = self._clock() + self._last.retry_s

@@ -149,6 +149,23 @@ def test_reapply_applies_the_condition_again_and_arms(bench):  # type: ignore[no
     assert "condition_reapplied" in events
 
 
+def test_what_the_console_says_of_gateway_answers():
+    from experiment_server.console import describe_answer, describe_result
+    from experiment_server.session import Step
+
+    sent = describe_result("gateway", {"command": "arm"}, Step(True, "", "familiarization"))
+    assert sent == "gateway arm: sent; the gateway's answer follows"
+    assert describe_result("resume", {}, Step(False, "the session is not paused", "consent")) == \
+        "resume: refused: the session is not paused"
+    refusal = "refused: cannot arm: p_{b->e,0} not captured (send zero first)"
+    assert describe_answer({"command": "arm", "ok": False, "reason": refusal, "supervisor": "DISARMED"}) == \
+        f"gateway arm: {refusal} (supervisor DISARMED)"
+    assert describe_answer({"command": "arm", "ok": True, "reason": "", "supervisor": "ARMED"}) == \
+        "gateway arm: done (supervisor ARMED)"
+    lost = describe_answer({"command": "zero", "ok": False, "reason": "no ack from the gateway", "supervisor": "UNKNOWN"})
+    assert lost.startswith("gateway zero: no answer from the gateway") and "refused" not in lost
+
+
 # ------------------------------------------------------------------ comanip serve, as a process
 
 
@@ -187,8 +204,8 @@ def test_first_ctrl_c_pauses_journals_stops_the_robot_and_says_how_to_resume(tmp
     actions = rows(data, "SELECT action, ok, args FROM operator_actions ORDER BY action_id")
     assert [a[:2] for a in actions[-2:]] == [("pause", 1), ("note", 1)]
     assert "Ctrl-C" in actions[-1][2]
-    # the robot was told at once: the server said goodbye, the gateway opened its deadman
-    assert any("said goodbye" in line for line in gateway.lines())
+    # the robot was told at once: the server said goodbye (or its link closed first), the gateway let go of it
+    assert any("said goodbye" in line or "closed; deadman open" in line for line in gateway.lines()), gateway.tail()
 
 
 def test_a_second_ctrl_c_exits_at_once(tmp_path):

@@ -480,6 +480,17 @@ def test_restart_mid_task_makes_a_new_attempt_after_the_condition_is_applied_aga
     assert (again["task_index"], again["attempt"]) == (running["task_index"], running["attempt"] + 1)
 
 
+@pytest.mark.parametrize("reasons", [("server_lost: the experiment server's link closed",),
+                                     ("server_stalled: loop_stalled", "deadman: no server heartbeat for 0.3 s")])
+def test_every_stop_the_server_caused_itself_is_cleared_by_it(study, reasons):
+    d = Driver(study)
+    d.to_support_removal()
+    d.engine = Engine(study, d.plan, session_id="S-1", participant_id="P-TEST01", snapshot=d.engine.snapshot())
+    d.gateway = GatewaySeen(1, "ESTOP", reasons, "B")
+    d.do("restarted")
+    assert [c for st in d.wait(0.001) for c in d.sent(st)] == ["clear_estop"]
+
+
 def test_restart_while_applying_a_condition_applies_it_again_and_arms(study):
     d = Driver(study)
     d.do("consent")
