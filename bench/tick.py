@@ -15,7 +15,8 @@ talk on their own) are timed apart and shown as "sim catch-up in reads".
 Baseline, in the same run and interleaved with the ticks: a fixed pure-Python workload
 (``reference``, a 3x3 rotation product and a quaternion normalisation in floats) whose cost
 tracks how fast this interpreter runs right now, so "tick / reference" compares runs on a busy
-and a quiet machine. Prints median and spread (p10-p90) over ticks in RUNNING, the median over
+and a quiet machine. ``--hot`` instead replays each phase on one tick's inputs (warm, no
+garbage collection, min over repeats): the code's own cost, for comparing changes on a busy machine. Prints median and spread (p10-p90) over ticks in RUNNING, the median over
 repetitions, the ratio to the baseline and the fraction of a 200 Hz and a 500 Hz period.
 """
 
@@ -167,6 +168,61 @@ def one_run(sim_seconds: float, rate: float, seed: int) -> dict[str, Any]:
     }
 
 
+def hot_phases(rate: float, number: int = 300, repeat: int = 15) -> dict[str, float]:
+    """Each pure phase replayed on one RUNNING tick's inputs: min over repeats of the mean per call (us).
+
+    Warm caches and no garbage collection (timeit's), so the figure is the code's own cost, which
+    a busy machine inflates far less than a live tick's; the drivers' rows include their devices'
+    lockstep catch-up (none: the clock stands still) and, for the motors' write, eight CAN frames.
+    """
+    import timeit
+
+    clock = SimClock()
+    cfg = LoopConfig(rate_hz=rate, swerve=HW.swerve)
+    holder: dict[str, SimOperator] = {}
+    devices, wiring, world = build_sim(HW, cfg, clock, goal_source=lambda t: holder["op"].goal(t), seed=0)
+    loop = GatewayLoop(devices, wiring, cfg)
+    op = SimOperator(loop, world, OperatorPlan(condition=CONDITION, tasks=TASKS[:1], pause_s=1.0))
+    holder["op"] = op
+    world.on_step.append(op)
+    loop.connect()
+    try:
+        run(loop, clock, world=world, duration_s=5.0)  # armed and driving by now
+        if loop.supervisor.state.value != "RUNNING":
+            raise RuntimeError(f"the replayed tick is not RUNNING ({loop.supervisor.state.value})")
+        now, dt = clock.now_ns(), 1.0 / rate
+        snap = loop._read()
+        est = loop._estimate_from(snap)
+        health = loop._health_from(snap, est, now)
+        cand = loop._control(est, dt)
+        dec = loop.supervisor.step(cand, health, now)
+        setpoints = dict(loop._write(dec, est, dt))
+        motors = devices.motors
+
+        def write_motors() -> None:
+            motors._next_send_ns = 0  # due every call: the eight frames go out each time
+            motors.write(setpoints)
+
+        phases: dict[str, Callable[[], object]] = {
+            "estimate": lambda: loop._estimate_from(snap),
+            "health": lambda: loop._health_from(snap, est, now),
+            "controllers": lambda: loop._control(est, dt),
+            "supervisor": lambda: loop.supervisor.step(cand, health, now),
+            "swerve step": lambda: loop.swerve.step(dec.command.twist, dt),
+            "state payload": lambda: loop.state_payload(dec, est, health, now, setpoints),
+            "read motors (CAN)": motors.read,
+            "write motors (CAN, 8 frames)": write_motors,
+            "read pressure (MAVLink)": devices.pressure.read,
+            "read poses": devices.poses.read,
+            "read F/T (one sensor)": next(iter(devices.force.values())).read,
+            "reference workload": reference,
+        }
+        return {k: min(timeit.repeat(fn, number=number, repeat=repeat)) / number * 1e6 for k, fn in phases.items()}
+    finally:
+        loop.close()
+        world.close()
+
+
 def spread(values: np.ndarray) -> str:
     p10, p50, p90 = np.percentile(values, [10, 50, 90])
     return f"p50 {p50:8.1f}  (p10 {p10:7.1f} .. p90 {p90:7.1f})"
@@ -178,7 +234,16 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--rate", type=float, default=200.0, help="loop rate (the tick's dt and the drivers' schedule)")
     ap.add_argument("--json", type=Path, help="also write the medians here")
+    ap.add_argument("--hot", action="store_true", help="only each phase replayed on one tick's inputs (robust on a busy machine)")
     args = ap.parse_args()
+    if args.hot:
+        costs = hot_phases(args.rate)
+        print("each phase replayed on one RUNNING tick's inputs, warm, no GC (min over repeats, us per call):")
+        for k, v in costs.items():
+            print(f"  {k:30s} {v:8.2f}")
+        if args.json:
+            args.json.write_text(json.dumps(costs, indent=2) + "\n")
+        return 0
     runs = [one_run(args.sim_seconds, args.rate, seed) for seed in range(args.repeats)]
     p50 = lambda key: statistics.median(float(np.median(r[key])) for r in runs)  # noqa: E731
     compute, ref = p50("compute_us"), p50("reference_us")
