@@ -15,9 +15,11 @@ talk on their own) are timed apart and shown as "sim catch-up in reads".
 Baseline, in the same run and interleaved with the ticks: a fixed pure-Python workload
 (``reference``, a 3x3 rotation product and a quaternion normalisation in floats) whose cost
 tracks how fast this interpreter runs right now, so "tick / reference" compares runs on a busy
-and a quiet machine. ``--hot`` instead replays each phase on one tick's inputs (warm, no
-garbage collection, min over repeats): the code's own cost, for comparing changes on a busy machine. Prints median and spread (p10-p90) over ticks in RUNNING, the median over
+and a quiet machine. Prints median and spread (p10-p90) over ticks in RUNNING, the median over
 repetitions, the ratio to the baseline and the fraction of a 200 Hz and a 500 Hz period.
+
+``--hot`` instead replays each phase on one RUNNING tick's inputs (warm, no garbage collection,
+min over repeats): the code's own cost, for comparing changes on a busy machine.
 """
 
 from __future__ import annotations
