@@ -362,6 +362,7 @@ class HeadsetSim:
         self.send_failures = 0
         self.connections = 0
         self.alignment_requested = False  # the server asked for the frames' alignment (ALIGNMENT_NEEDED)
+        self._alignment_outstanding = False  # our alignment_points are on their way: a request crossed them
         self._answered: set[tuple[str, str]] = set()
         self._answer_seq: dict[int, Message] = {}
         self._heartbeat_ns = 250_000_000
@@ -459,6 +460,7 @@ class HeadsetSim:
 
         sent = self.send("alignment_points", {"pairs": [{"tracking": xyz(t), "headset": xyz(h)} for t, h in pairs]})
         if sent is not None:
+            self._alignment_outstanding = True
             self._say(f"sent {len(pairs)} alignment pairs")
         return sent
 
@@ -545,8 +547,11 @@ class HeadsetSim:
                 self.pongs.append((msg, t_recv))
             else:
                 self.replies.append(msg)
-                if msg.type == "alignment_result" and not p["ok"] and p["reason"].startswith(ALIGNMENT_NEEDED[:16]):
-                    self.alignment_requested = True
+                if msg.type == "alignment_result":
+                    if not p["ok"] and p["reason"].startswith(ALIGNMENT_NEEDED[:16]):
+                        self.alignment_requested = not self._alignment_outstanding
+                    else:
+                        self._alignment_outstanding = False
                 self._say(f"{msg.type}: {json.dumps(p, sort_keys=True)}")
 
     def _on_welcome(self, msg: Message, now: int) -> None:
@@ -558,6 +563,7 @@ class HeadsetSim:
             return
         if not self.welcomed:
             self._say(f"welcomed by {p['server_id']} (protocol {p['version']}, session {p['session_id']})")
+            self._alignment_outstanding = False  # a restarted server never got (or answers) points sent before
         self.welcomed = True
         self._heartbeat_ns = p["heartbeat_interval_ms"] * 1_000_000
         self._next_heartbeat_ns = now + self._heartbeat_ns
