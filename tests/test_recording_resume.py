@@ -67,20 +67,25 @@ def run_then_kill(tmp_path: Path, peers, *, kill_recorder: bool):  # type: ignor
     folder = data / "sessions" / sid
 
     proc = start_server(data, sid, script, p, log)
-    wait_for(data, proc, lambda: session_state(data, sid)[2] >= 20, "20 completed tasks")
-    if kill_recorder:
-        time.sleep(2.5)  # at least one of the recorder's once-a-second flushes closes a chunk with those goals
-    assert proc.poll() is None, "the session ended before the kill"
-    recorder = recorder_pid(proc)
-    if kill_recorder:
-        os.kill(recorder, signal.SIGKILL)  # both die at once, as on a power cut
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-    wait_gone(recorder)
-    killed_check = rerun_cli("mcap", "check", str(folder / "session.mcap")).returncode
+    try:
+        wait_for(data, proc, lambda: session_state(data, sid)[2] >= 20, "20 completed tasks")
+        if kill_recorder:
+            time.sleep(2.5)  # at least one of the recorder's once-a-second flushes closes a chunk with those goals
+        assert proc.poll() is None, "the session ended before the kill"
+        recorder = recorder_pid(proc)
+        if kill_recorder:
+            os.kill(recorder, signal.SIGKILL)  # both die at once, as on a power cut
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        wait_gone(recorder)
+        killed_check = rerun_cli("mcap", "check", str(folder / "session.mcap")).returncode
 
-    proc = start_server(data, sid, script, p, log)
-    finish(proc, log)
+        proc = start_server(data, sid, script, p, log)
+        finish(proc, log)
+    finally:
+        if proc.poll() is None:  # a failed wait: stop the server (its recorder follows) before the next test
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=60)
     return data, sid, folder, killed_check, log
 
 
