@@ -136,11 +136,14 @@ class _Idle:
     def __init__(self, rate: float) -> None:
         self.config = LoopConfig(rate_hz=rate, swerve=HW.swerve)
         self.port = None
+        self.defer_publish = False
         self.starts: list[int] = []
-        self._clock = time.monotonic_ns
 
     def tick(self, now_ns: int, dt: float) -> None:
         self.starts.append(now_ns)
+
+    def publish_state(self) -> None:
+        pass
 
 
 def bare(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = Pacing()) -> np.ndarray:

@@ -261,6 +261,8 @@ class GatewayLoop:
         self._state_every = max(1, round(config.rate_hz / config.state_rate_hz))
         self._last_poses: dict[str, tuple[Pose, int]] = {}  # for the state message while a tracker is out
         self.listeners: list[Callable[[TickResult], None]] = []
+        self.defer_publish = False  # the runner publishes gateway_state in the tick's slack (publish_state)
+        self._state_out: dict[str, Any] | None = None
         self._logged_codes: tuple[str, ...] = ()
         self._logged_state = State.DISARMED
         self._held_since_ns = self._summary_ns = 0
@@ -321,13 +323,22 @@ class GatewayLoop:
         if self.port is not None:
             self.port.supervisor_state = decision.state.value
             if self.tick_count % self._state_every == 0:
-                self.port.publish("gateway_state", self.state_payload(decision, est, health, now_ns, setpoints))
+                self._state_out = self.state_payload(decision, est, health, now_ns, setpoints)
+                if not self.defer_publish:
+                    self.publish_state()
         result = TickResult(self.tick_count, now_ns, dt, decision, candidate, setpoints, est, health,
                             tuple(verdicts), time.perf_counter_ns() - t_start)
         self.tick_count += 1
         for listener in self.listeners:
             listener(result)
         return result
+
+    def publish_state(self) -> None:
+        """Encode, validate and send the tick's gateway_state, if it made one (the runner calls this in
+        the slack after the tick: the encoding is I/O, not control, and costs ~0.2 ms)."""
+        if self._state_out is not None and self.port is not None:
+            payload, self._state_out = self._state_out, None
+            self.port.publish("gateway_state", payload)
 
     def _log_supervisor(self, decision: Decision, now_ns: int) -> None:
         """Log what changed, not every tick: a transition to another state, a change in the stop
@@ -866,8 +877,8 @@ def run(loop: GatewayLoop, clock: RealClock | SimClock, *, world: World | None =
         pacer: Pacer | None = None) -> RunStats:
     """Tick at the loop's rate until `duration_s` (clock time) or `should_stop()`.
 
-    Each tick starts at an absolute deadline (start + k periods). After the tick the simulated
-    world, if any, is brought to the next deadline's time (so at the deadline the tick reads at
+    Each tick starts at an absolute deadline (start + k periods). After the tick its gateway_state
+    (if due) is encoded and sent, the simulated world, if any, is brought to the next deadline's time (so at the deadline the tick reads at
     once), garbage is collected if the slack allows, and the rest of the slack is the Pacer's
     wait. dt handed to the tick is always the nominal period. The discrete controllers keep one
     discretisation (MRAC's reference model is an exact discretisation, expensive to redo), and
@@ -885,12 +896,14 @@ def run(loop: GatewayLoop, clock: RealClock | SimClock, *, world: World | None =
     dt = period_ns / 1e9
     if world is not None:
         world.step(next_ns)
+    loop.defer_publish = True
     try:
         while not should_stop():
             now = clock.now_ns()
             if end_ns is not None and now >= end_ns:
                 break
             loop.tick(now, dt)
+            loop.publish_state()
             stats.ticks += 1
             next_ns += period_ns
             if clock.now_ns() > next_ns + period_ns:
@@ -901,5 +914,6 @@ def run(loop: GatewayLoop, clock: RealClock | SimClock, *, world: World | None =
             collector(pacer.wall_left_s(next_ns))
             pacer.wait_until(next_ns)
     finally:
+        loop.defer_publish = False
         collector.close()
     return stats
