@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import textwrap
+from collections import Counter
 from pathlib import Path
 
 import fastjsonschema
@@ -55,6 +57,16 @@ def entity_paths(rrd: Path) -> set[str]:
     return set(rc.RrdReader(str(rrd)).store().schema().entity_paths())
 
 
+def temporal_rows(rrd: Path) -> Counter:
+    """Rows logged on the timelines per entity (static rows not counted), from the store's summary."""
+    rows: Counter = Counter()
+    for line in rc.RrdReader(str(rrd)).store().summary().splitlines():
+        m = re.match(r"^(\S+) rows=(\d+) static=(True|False)", line)
+        if m and m[3] == "False":
+            rows[m[1]] += int(m[2])
+    return rows
+
+
 def test_session_files_pass_reader_and_rerun_checks(tmp_path: Path) -> None:
     rec = record_session(tmp_path / "s")
     mcap_path, rrd_path = tmp_path / "s" / "session.mcap", tmp_path / "s" / "session.rrd"
@@ -82,7 +94,7 @@ def test_session_files_pass_reader_and_rerun_checks(tmp_path: Path) -> None:
 
 
 def test_replayed_rrd_has_the_live_entities(tmp_path: Path) -> None:
-    record_session(tmp_path / "s")
+    record_session(tmp_path / "s", n_states=420)  # 105 decimated states: not a whole number of batches
     live = tmp_path / "s" / "session.rrd"
     replayed = tmp_path / "replayed.rrd"
     n = mcap_to_rrd(tmp_path / "s" / "session.mcap", replayed)
@@ -91,6 +103,10 @@ def test_replayed_rrd_has_the_live_entities(tmp_path: Path) -> None:
     live_entities = entity_paths(live)
     assert "/world/cmo" in live_entities and "/plots/base_velocity" in live_entities
     assert entity_paths(replayed) == live_entities
+    # every decimated gateway state (420 at 200 Hz -> 105 at 50 Hz) reached rerun, live and replayed
+    rows = temporal_rows(live)
+    assert rows["/plots/forces"] == rows["/world/cmo"] == rows["/world/ee"] == 105
+    assert temporal_rows(replayed) == rows
 
 
 WRITER = textwrap.dedent("""

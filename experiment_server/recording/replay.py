@@ -86,6 +86,8 @@ def mcap_to_rrd(mcap_path: Path, rrd_path: Path | None, *, live: bool = False, r
         n += 1
     if view is None:  # an empty session still gets a valid recording with its blueprint
         RerunView(rec, session_start_ns=0, wall_minus_mono_ns=0, rate_hz=rate_hz)
+    else:
+        view.flush()  # the gateway states still collected for send_columns
     rec.flush(timeout_sec=30.0)
     rec.disconnect()
     return n
