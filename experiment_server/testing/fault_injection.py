@@ -52,24 +52,28 @@ __all__ = ["Fault", "Outcome", "PHASES", "plan_faults", "run"]
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "studies" / "paper.yaml"
 OPERATOR_SCRIPT = Path(__file__).with_name("auto_operator.yaml")
-THINK_S = 20.0  # simulated seconds a participant takes to answer a survey or a TLX
+THINK_S = 10.0  # simulated seconds a participant takes to answer a survey or a TLX
+DEFAULT_SPEED = 4.0  # the deadman's 200 ms is 50 ms of wall time: a busy test machine keeps up
+DEFAULT_SETS = 1  # one set of the paper's 8 tasks has every phase (its condition is applied after the familiarization)
+POLL_S = 0.01  # how often the study database is looked at
 WAIT_S = 300.0  # hang guard (wall seconds) for any one wait: a stuck session fails the run, it never hangs it
 
 # The phases a fault can hit, in the order of the procedure. Per phase: the session states it is,
-# whether it belongs to a set, and the longest random delay (wall seconds at --speed 10; scaled by
-# 10 / speed) after the phase is seen that still surely falls inside it (each phase lasts longer:
-# think times, the script's waits, the procedure's own waits).
-PHASES: dict[str, tuple[tuple[str, ...], bool, float]] = {
-    "consent": (("consent",), False, 0.8),
-    "pre_survey": (("pre_survey",), False, 1.0),
-    "familiarization": (("familiarization_setup", "familiarization"), False, 0.25),
-    "applying_condition": (("applying_condition",), True, 0.12),
-    "task_go": (("task_go",), True, 0.3),
-    "task_pause": (("task_pause",), True, 0.3),
-    "paused": ((), True, 0.15),  # a session paused by the fault before (its condition being re-applied)
-    "support_return": (("support_return",), True, 0.12),
-    "tlx": (("tlx",), True, 1.0),
-    "post_survey": (("post_survey",), False, 1.0),
+# whether it belongs to a set, and the longest random delay after the phase is seen that still
+# surely falls inside it, in simulated seconds (the procedure's own waits and the think time
+# make it last longer) or, for a phase that the server's start-up or the operator script's
+# pauses make last, in wall seconds ("wall").
+PHASES: dict[str, tuple[tuple[str, ...], bool, float, str]] = {
+    "consent": (("consent",), False, 0.8, "wall"),  # the server's start-up, then the script's consent
+    "pre_survey": (("pre_survey",), False, THINK_S / 2, "sim"),
+    "familiarization": (("familiarization_setup", "familiarization"), False, 1.5, "sim"),
+    "applying_condition": (("applying_condition",), True, 1.0, "sim"),  # the 2 s MRAC settling wait
+    "task_go": (("task_go",), True, 2.5, "sim"),
+    "task_pause": (("task_pause",), True, 2.5, "sim"),  # the 5 s countdown
+    "paused": ((), True, 1.0, "sim"),  # a session paused by the fault before (its condition being re-applied)
+    "support_return": (("support_return",), True, 0.12, "wall"),  # the script's 0.2 s
+    "tlx": (("tlx",), True, THINK_S / 2, "sim"),
+    "post_survey": (("post_survey",), False, THINK_S / 2, "sim"),
 }
 RECURRING = {"applying_condition", "task_go", "task_pause"}  # seen again if a delay overshoots
 REAPPLIED = ("familiarization", "applying_condition", "task_go", "task_pause")  # a restart re-applies the condition
@@ -103,12 +107,12 @@ def plan_faults(seed: int, kills: int, gateway_restarts: int, headset_restarts: 
     (round robin, so each phase gets its share), gateway and headset restarts in phases where
     they matter, sets and delays drawn from `seed`. A `paused` kill follows a server kill."""
     rng = random.Random(seed)
-    scale = 10.0 / speed
     names = list(PHASES)
 
     def fault(kind: str, phase: str) -> Fault:
-        states, in_set, longest = PHASES[phase]
-        return Fault(kind, phase, rng.randrange(n_sets) if in_set else None, rng.uniform(0.0, longest * scale))
+        states, in_set, longest, unit = PHASES[phase]
+        wall = longest / speed if unit == "sim" else longest
+        return Fault(kind, phase, rng.randrange(n_sets) if in_set else None, rng.uniform(0.0, wall))
 
     kinds = ["server"] * kills + ["gateway"] * gateway_restarts + ["headset"] * headset_restarts
     faults = []
@@ -213,7 +217,7 @@ class Stack:
             self.headset = subprocess.Popen(
                 [sys.executable, "-m", "comanip", "headset-sim", "--connect", f"127.0.0.1:{self.stream_port}",
                  "--request-port", str(self.request_port), "--client-id", "headset-1", "--align",
-                 "--speed", f"{self.speed:g}", "--script", str(self.answers), "--until-ended", "--fps", "30"],
+                 "--speed", f"{self.speed:g}", "--script", str(self.answers), "--until-ended"],
                 stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=self.env)
 
     @staticmethod
@@ -255,13 +259,13 @@ class Watch:
     def __init__(self, data: Path, sid: str) -> None:
         self.db = data / "study.db"
         self.sid = sid
+        self._con = sqlite3.connect(f"file:{self.db}?mode=ro", uri=True, timeout=10)  # each query sees the last commit
 
     def rows(self, sql: str, *params: Any) -> list[tuple[Any, ...]]:
-        con = sqlite3.connect(f"file:{self.db}?mode=ro", uri=True, timeout=10)
-        try:
-            return con.execute(sql, params).fetchall()
-        finally:
-            con.close()
+        return self._con.execute(sql, params).fetchall()
+
+    def close(self) -> None:
+        self._con.close()
 
     def now(self) -> dict[str, Any]:
         """state, paused, set_index, task_index, status, steps, running (a trial row is running)."""
@@ -280,7 +284,7 @@ STATE_RANK = {name: i for i, name in enumerate((
 
 
 def _in_phase(now: dict[str, Any], fault: Fault) -> bool:
-    states, in_set, _ = PHASES[fault.phase]
+    states, in_set, _, _ = PHASES[fault.phase]
     if in_set and now["set_index"] != fault.set_index:
         return False
     if fault.phase == "paused":
@@ -298,7 +302,7 @@ def _past(now: dict[str, Any], fault: Fault, n_sets: int) -> bool:
     """The session is beyond the fault's phase for good: a fault planned there cannot happen any more."""
     if now["status"] != "running":
         return True
-    states, in_set, _ = PHASES[fault.phase]
+    states, in_set, _, _ = PHASES[fault.phase]
     at = (-1 if now["set_index"] is None else now["set_index"], STATE_RANK[now["state"]])
     if fault.phase == "paused":
         return at[0] > (fault.set_index if fault.set_index is not None else n_sets)
@@ -310,8 +314,8 @@ class Aborted(Exception):
     """A wait that cannot succeed (the session ended, a process died, the hang guard fired)."""
 
 
-def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *, speed: float = 10.0,
-        n_sets: int = 2, seed: int = 1, work: Path | None = None, out: Callable[[str], None] = print) -> Outcome:
+def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *, speed: float = DEFAULT_SPEED,
+        n_sets: int = DEFAULT_SETS, seed: int = 1, work: Path | None = None, out: Callable[[str], None] = print) -> Outcome:
     """Run one session through the planned faults; see the module docstring."""
     outcome = Outcome()
     faults = plan_faults(seed, kills, gateway_restarts, headset_restarts, n_sets, speed)
@@ -325,6 +329,7 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
     def say(line: str) -> None:
         out(f"[{time.monotonic() - t0:6.1f} s] {line}")
 
+    watch: Watch | None = None
     try:
         stack.make_session()
         watch = Watch(stack.data, stack.sid)
@@ -347,11 +352,11 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
                 try:
                     now = watch.now()
                 except sqlite3.OperationalError:  # busy: ask again
-                    time.sleep(0.005)
+                    time.sleep(POLL_S)
                     continue
                 if cond(now):
                     return now
-                time.sleep(0.005)
+                time.sleep(POLL_S)
             raise Aborted(f"timed out ({WAIT_S:g} s) waiting for {what}; last {watch.now()}\n"
                           f"{stack.tail('serve.log')}")
 
@@ -367,7 +372,7 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
                     break  # the session went past it (a phase shorter than the poll): missed
                 end = time.monotonic() + delay
                 while time.monotonic() < end and _in_phase(now, fault):
-                    time.sleep(0.003)
+                    time.sleep(POLL_S)
                     try:
                         now = watch.now()
                     except sqlite3.OperationalError:
@@ -420,6 +425,8 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
         outcome.failures.append(str(exc))
     finally:
         stack.close()
+        if watch is not None:
+            watch.close()
         outcome.wall_s = time.monotonic() - t0
         if tmp is not None and outcome.ok:
             tmp.cleanup()
@@ -434,7 +441,7 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
 
 
 def _phase_of(now: dict[str, Any]) -> str:
-    for phase, (states, _, _) in PHASES.items():
+    for phase, (states, _, _, _) in PHASES.items():
         if now["state"] in states:
             return phase
     return now["state"]
@@ -529,11 +536,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--kills", type=int, default=20, help="server kills (default 20; more for a soak)")
     parser.add_argument("--gateway-restarts", type=int, default=5, help="gateway kills and restarts (default 5)")
     parser.add_argument("--headset-restarts", type=int, default=5, help="headset simulator kills and restarts (default 5)")
-    parser.add_argument("--speed", type=float, default=10.0, help="the run's simulated clock, times real time (default 10)")
-    parser.add_argument("--sets", type=int, default=2, help="sets of the paper's study to run (default 2)")
+    parser.add_argument("--speed", type=float, default=DEFAULT_SPEED,
+                        help=f"the run's simulated clock, times real time (default {DEFAULT_SPEED:g})")
+    parser.add_argument("--sets", type=int, default=DEFAULT_SETS,
+                        help=f"sets of the paper's study to run (default {DEFAULT_SETS})")
     parser.add_argument("--seed", type=int, default=1, help="seed of the fault plan and the simulated participant")
     parser.add_argument("--work", type=Path, help="keep everything (data, logs) in this folder")
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the processes it started on the way out
     if min(args.kills, args.gateway_restarts, args.headset_restarts) < 0 or args.sets < 1:
         parser.error("counts must be >= 0 and --sets >= 1")
     if args.work is not None:
