@@ -806,6 +806,9 @@ class Pacer:
                 self._port.handle_ready()
             return
         margin = self.spin_margin_s if spin else 0.0
+        # Serve the sockets at least once per wait, even a loop that is late and has no slack left:
+        # otherwise a loop falling behind would stop reading heartbeats and commands altogether.
+        self._dispatch(self._poller.poll(0))
         while True:
             left = self.wall_left_s(t_ns)
             if left <= margin:

@@ -476,3 +476,38 @@ def test_bad_or_missing_conditions_are_refused_with_the_field_named(rig):
     ack = rig.command("set_condition", None)
     assert not ack["ok"] and "needs a condition" in ack["reason"]
     assert rig.loop.condition_name is None
+
+
+def test_a_loop_with_no_slack_still_reads_heartbeats_and_commands():
+    """A tick that overran leaves no time to wait; the Pacer still serves the command port once,
+    so a late loop keeps hearing the server (no spurious deadman) and its commands."""
+    from gateway.loop import Pacer, RealClock
+
+    clock = RealClock()
+    port = CommandPort(PortConfig(command_port=0, state_port=0), clock_ns=clock.now_ns)
+    pacer = Pacer(clock, 5_000_000, port=port)
+    ctx = zmq.Context()
+    dealer = ctx.socket(zmq.DEALER)
+    dealer.setsockopt(zmq.LINGER, 0)
+    dealer.connect(f"tcp://127.0.0.1:{port.command_port}")
+    enc = Encoder()
+    try:
+        dealer.send(enc.encode("hello", {"client_id": "late-test", "role": "experiment_server",
+                                         "min_version": 1, "max_version": 1, "software": "pytest"}))
+        end = time.monotonic() + 10
+        while port.owner is None and time.monotonic() < end:
+            pacer.wait_until(clock.now_ns() - 1)  # the deadline has already passed: no slack at all
+        assert port.owner == "late-test"
+        before = port.heartbeats
+        dealer.send(enc.encode("heartbeat", {"client_id": "late-test", "status": "ok"}))
+        dealer.send(enc.encode("gateway_command", {"command_id": 1, "command": "arm", "condition": None,
+                                                   "reason": "late"}))
+        taken: list = []
+        while (port.heartbeats == before or not taken) and time.monotonic() < end:
+            pacer.wait_until(clock.now_ns() - 1)
+            taken += port.take_commands()
+        assert port.heartbeats == before + 1 and [c.command for c in taken] == ["arm"]
+    finally:
+        dealer.close(0)
+        ctx.term()
+        port.close()

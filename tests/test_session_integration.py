@@ -269,12 +269,7 @@ def test_sigkill_at_any_point_then_resume_loses_nothing_and_counts_nothing_twice
     study = demo_study(PAPER, 3, tmp_path / "three-sets.yaml")
     pid, sid = new_session(data, study)
     p = peers(ScriptedPolicy(seed=2, answer_delay_s=0.15))
-    script = tmp_path / "script.yaml"
-    auto = AUTO.read_text()
-    slow_return = auto.replace("- {when: {state: support_return}, do: confirm_support_returned}",
-                               "- {when: {state: support_return}, after_s: 0.1, do: confirm_support_returned}")
-    assert slow_return != auto
-    script.write_text(slow_return, encoding="utf-8")
+    script = AUTO  # its support_return rule waits a moment, so the kill there has a state to land in
     log = tmp_path / "serve.log"
     clock = Timebase(SPEED)  # the run's clock: the server's go_ns are on it
 
