@@ -281,7 +281,7 @@ def _serve(args: argparse.Namespace) -> int:
              "headset_link": f"{args.host}:{args.headset_stream_port}",
              "gateway": f"{args.gateway}:{args.gateway_command_port}"}
     recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live, hosts=hosts,
-                                                               speed=timebase.speed)
+                                                               clock=timebase)
     try:
         headset = HeadsetLink(link_config, tap=headset_tap(recorder), clock_ns=timebase)
     except (ConfigError, OSError) as exc:
@@ -349,7 +349,7 @@ def _loopback(host: str) -> bool:
     return is_loopback_host(host)
 
 
-def _recorder(session: OpenSession, *, live: bool, hosts: dict[str, str], speed: float) -> Any:
+def _recorder(session: OpenSession, *, live: bool, hosts: dict[str, str], clock: Any) -> Any:
     """The MCAP + rerun recorder (experiment_server.recording) behind the runner's hooks.
 
     A resumed session's earlier recording is salvaged and merged, never overwritten.
@@ -359,5 +359,5 @@ def _recorder(session: OpenSession, *, live: bool, hosts: dict[str, str], speed:
     study_copy = session.folder / "study.yaml"
     if not study_copy.exists():
         study_copy.write_text(session.row.study_text, encoding="utf-8")
-    return FolderRecorder(session, study_path=study_copy, live=live, hosts=hosts,
-                          manifest_extra={"time_scale": session.row.time_scale, "speed": speed})
+    return FolderRecorder(session, study_path=study_copy, live=live, hosts=hosts, clock_ns=clock,
+                          manifest_extra={"time_scale": session.row.time_scale, "speed": clock.speed})

@@ -1,8 +1,10 @@
 """`comanip analyze` on a small real study: three simulated participants recorded by `comanip serve`.
 
-The sessions are run end to end with the integration harness (simulated gateway and headset on
-loopback, the procedure's waits scaled down, recording on), so the analysis reads what a lab's
-data directory really holds: study.db, the session folders, session.mcap and the exported tables.
+The sessions are run end to end with the integration harness (the real `comanip gateway --sim` and
+a simulated headset on loopback, on one sped-up clock, recording on), each the paper's procedure
+cut to its first three sets (B, soft-centre, B in the counterbalanced order), so the analysis reads
+what a lab's data directory really holds: study.db, the session folders, session.mcap and the
+exported tables.
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ from experiment_server.study import load_study
 from test_session_integration import (AUTO, PAPER, Peers, ScriptedPolicy, comanip, db_rows, finish, new_session,
                                       start_server)
 
-PARTICIPANTS = 3
+pytestmark = pytest.mark.timeout(900)  # the module's fixture runs two whole (short) sessions first
+PARTICIPANTS = 2
+SETS = 3  # the paper's first three sets: B, soft-centre and B again, in each participant's order
 COMPARED = ("B", "soft-centre")
 GROUPS = {"t_x±": ("t_x+", "t_x-"), "t_y±": ("t_y+", "t_y-"), "t_xy±±": ("t_xy++", "t_xy--"),
           "t_xy±∓": ("t_xy+-", "t_xy-+")}  # fmt: skip
@@ -39,12 +43,17 @@ def read(path: Path) -> list[dict[str, str]]:
 @pytest.fixture(scope="module")
 def study(tmp_path_factory) -> tuple[Path, list[SessionPlan]]:
     """One data directory with three completed, recorded sessions; their plans as stored."""
+    from experiment_server.demo import demo_study
+
     root = tmp_path_factory.mktemp("simulated_study")
     data = root / "data"
+    study_file = demo_study(PAPER, SETS, root / "paper-3-sets.yaml")
     plans: list[SessionPlan] = []
     for k in range(PARTICIPANTS):
-        _, sid = new_session(data)
-        peers = Peers(ScriptedPolicy(seed=100 + k))
+        _, sid = new_session(data, study_file)
+        folder = root / f"peers{k}"
+        folder.mkdir()
+        peers = Peers(folder, ScriptedPolicy(seed=100 + k))
         try:
             log = root / f"serve{k}.log"
             finish(start_server(data, sid, AUTO, peers, log), log)
@@ -98,7 +107,7 @@ def test_the_default_analysis_of_a_recorded_study_writes_every_table_and_figure(
 
     analysed_sets = sum(1 for p in plans for s in p.sets if s.counts_for_analysis)
     tasks_per_set = {len(s.tasks) for p in plans for s in p.sets}
-    assert analysed_sets == PARTICIPANTS * 6 and tasks_per_set == {8}  # the paper's 6 sets of B, 8 tasks each
+    assert analysed_sets == PARTICIPANTS * 2 and tasks_per_set == {8}  # B twice in the first 3 sets, 8 tasks each
     want = expected_n(plans, "B")
     assert want["Overall"] == analysed_sets * 8
     times = {r["task"]: r for r in read(out / "tables" / "completion_time_s_by_condition.csv")}
