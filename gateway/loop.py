@@ -98,6 +98,7 @@ WATCHDOG_TIMER_EXPIRED = 0x800  # ODrive AxisError
 _COVERED_AXIS_FAULTS = frozenset({"heartbeat_lost", "axis_error", "watchdog", "not_closed_loop"})
 _CAN_FAULTS = frozenset({"bus_error", "bus_error_frame", "tx_failed", "bus_open_failed"})
 _STALE_FAULTS = frozenset({"stale", "not_seen", "tracker_lost", "link_lost"})
+MAX_GC_SKIPS = 200  # ticks in a row without the slack to collect, after which the next one collects anyway
 SUMMARY_INTERVAL_S = 10.0  # while the base is held by a fault, one log line per this many clock seconds
 
 
@@ -854,15 +855,18 @@ class _SlackCollector:
         self._pacing = pacing
         self._stats = stats
         self._n = 0
+        self._skipped = 0
         self._was_enabled = gc.isenabled()
         gc.collect()
         gc.freeze()
         gc.disable()
 
     def __call__(self, wall_left_s: float) -> None:
-        if wall_left_s < self._pacing.gc_slack_s:
+        if wall_left_s < self._pacing.gc_slack_s and self._skipped < MAX_GC_SKIPS:
             self._stats.gc_skipped += 1
+            self._skipped += 1
             return
+        self._skipped = 0  # a loop that never has the slack (a sped-up sim) still collects, bounded memory first
         self._n += 1
         generation = 2 if self._n % 10_000 == 0 else 1 if self._n % 100 == 0 else 0
         gc.collect(generation)

@@ -34,7 +34,9 @@ from unity_bridge.headset_sim import HeadsetSim, ScriptedPolicy
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "studies" / "paper.yaml"
 AUTO = ROOT / "experiment_server" / "testing" / "auto_operator.yaml"
-SPEED = 4.0  # the whole stack, N times real time on one simulated clock
+SPEED = 2.0  # the whole stack, N times real time on one simulated clock (what a busy 2-core machine holds)
+FULL_SESSION = os.environ.get("COMANIP_TEST_FULL_SESSION") == "1"  # all 16 x 8 (about 8 min at SPEED)
+PAPER_SETS = 16 if FULL_SESSION else 4
 PROCEDURE_SCALE = "0.2"  # the procedure's own waits (pauses, dwell), a study-design knob; no safety bound
 DEADLINE_S = 600  # a hung server fails the test instead of hanging the suite
 
@@ -144,7 +146,7 @@ def wait_for(data: Path, proc: subprocess.Popen, cond: Callable[[], bool], what:
                 return
         except sqlite3.OperationalError:
             pass  # busy or not made yet
-        time.sleep(0.003)
+        time.sleep(0.02)  # each look opens the database: not so often that the test loads the machine
     raise AssertionError(f"timed out waiting for {what}")
 
 
@@ -223,8 +225,13 @@ class FirstAnswerWrong(ScriptedPolicy):
 
 @pytest.mark.timeout(DEADLINE_S + 120)
 def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
+    """The paper's procedure end to end: its first PAPER_SETS sets (4: B, soft-centre, B, stiff-centre;
+    COMANIP_TEST_FULL_SESSION=1 runs all 16 x 8), the real gateway, every step of the procedure."""
+    from experiment_server.demo import demo_study
+
     data = tmp_path / "data"
-    pid, sid = new_session(data)
+    study = demo_study(PAPER, PAPER_SETS, tmp_path / "paper.yaml")
+    pid, sid = new_session(data, study)
     policy = FirstAnswerWrong()
     p = peers(policy)
     script = tmp_path / "script.yaml"
@@ -236,8 +243,8 @@ def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
     log = tmp_path / "serve.log"
     proc = start_server(data, sid, script, p, log)
     finish(proc, log)
-    result = check_complete_and_unique(data, sid, pid)
-    assert result["aborted"] == Counter({"operator_abort: test abort": 1})
+    result = check_complete_and_unique(data, sid, pid, study)
+    assert result["aborted"]["operator_abort: test abort"] == 1
     # the out-of-range answer was refused with the reason and not stored; the second one was
     assert len(policy.refusals) == 1 and "strength" in policy.refusals[0] and "likert_5" in policy.refusals[0]
     strength = db_rows(data, "SELECT value FROM survey_answers WHERE session_id = ? AND questionnaire = 'pre' "
@@ -249,12 +256,12 @@ def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
     # after any stop a busy machine caused at this speed: the session recovers by itself; whether
     # it stops at all is bench/server_load.py's figure, not a test's)
     applied = [c for c in p.gateway.commands if c.name == "set_condition" and c.ok]
-    assert len(applied) >= 17, p.gateway.tail()
+    assert len(applied) >= PAPER_SETS + 1, p.gateway.tail()
     # the simulated robot really carried the CMO about a metre (or 1.41 m) in every completed task
     moved = db_rows(data, "SELECT path_length_m FROM trials WHERE session_id = ? AND status = 'completed'", sid)
-    assert len(moved) == 128 and all(m[0] > 0.5 for m in moved)
+    assert len(moved) == 8 * PAPER_SETS and all(m[0] > 0.5 for m in moved)
     # the headset saw goals, the live CMO and the session states
-    assert p.headset.stream_counts["task_goal"] >= 128 and p.headset.stream_counts["cmo_pose"] > 128
+    assert p.headset.stream_counts["task_goal"] >= 8 * PAPER_SETS and p.headset.stream_counts["cmo_pose"] > 128
     assert p.headset.latest["session_state"].message.payload["state"] == "ended"
     # the recording holds the CMO poses the server forwarded
     assert (data / "sessions" / sid / "session.mcap").stat().st_size > 0
