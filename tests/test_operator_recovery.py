@@ -21,7 +21,7 @@ from typing import Any
 
 import pytest
 
-from experiment_server.console import InteractiveConsole, ScriptedOperator, parse_script, run_session
+from experiment_server.console import InteractiveConsole, ScriptedOperator, parse_script
 from experiment_server.testing.stack import GatewayProcess, free_port
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -55,22 +55,23 @@ OPERATOR_SCRIPT = Path(__file__).with_name("auto_operator.yaml")
 THINK_S = 10.0  # simulated seconds a participant takes to answer a survey or a TLX
 DEFAULT_SPEED = 4.0  # the deadman's 200 ms is 50 ms of wall time: a busy test machine keeps up
 DEFAULT_SETS = 1  # one set of the paper's 8 tasks has every phase (its condition is applied after the familiarization)
+DEFAULT_TIME_SCALE = 0.2  # the procedure's own waits (countdown, settling, dwell) shortened, as the other session tests do
 POLL_S = 0.01  # how often the study database is looked at
 WAIT_S = 300.0  # hang guard (wall seconds) for any one wait: a stuck session fails the run, it never hangs it
 
 # The phases a fault can hit, in the order of the procedure. Per phase: the session states it is,
 # whether it belongs to a set, and the longest random delay after the phase is seen that still
-# surely falls inside it, in simulated seconds (the procedure's own waits and the think time
-# make it last longer) or, for a phase that the server's start-up or the operator script's
-# pauses make last, in wall seconds ("wall").
+# surely falls inside it: in simulated seconds of the procedure's own waits ("procedure": times
+# the session's --time-scale), of the think time ("sim"), or, for a phase that the server's
+# start-up or the operator script's pauses make last, in wall seconds ("wall").
 PHASES: dict[str, tuple[tuple[str, ...], bool, float, str]] = {
     "consent": (("consent",), False, 0.8, "wall"),  # the server's start-up, then the script's consent
     "pre_survey": (("pre_survey",), False, THINK_S / 2, "sim"),
-    "familiarization": (("familiarization_setup", "familiarization"), False, 1.5, "sim"),
-    "applying_condition": (("applying_condition",), True, 1.0, "sim"),  # the 2 s MRAC settling wait
-    "task_go": (("task_go",), True, 2.5, "sim"),
-    "task_pause": (("task_pause",), True, 2.5, "sim"),  # the 5 s countdown
-    "paused": ((), True, 1.0, "sim"),  # a session paused by the fault before (its condition being re-applied)
+    "familiarization": (("familiarization_setup", "familiarization"), False, 1.0, "procedure"),
+    "applying_condition": (("applying_condition",), True, 1.0, "procedure"),  # the 2 s MRAC settling wait
+    "task_go": (("task_go",), True, 2.5, "sim"),  # walking the CMO to the goal takes seconds
+    "task_pause": (("task_pause",), True, 2.5, "procedure"),  # the 5 s countdown
+    "paused": ((), True, 1.0, "procedure"),  # a session paused by the fault before (its condition re-applied)
     "support_return": (("support_return",), True, 0.12, "wall"),  # the script's 0.2 s
     "tlx": (("tlx",), True, THINK_S / 2, "sim"),
     "post_survey": (("post_survey",), False, THINK_S / 2, "sim"),
@@ -102,7 +103,7 @@ def _order(f: Fault) -> tuple[int, int]:
 
 
 def plan_faults(seed: int, kills: int, gateway_restarts: int, headset_restarts: int, n_sets: int,
-                speed: float) -> list[Fault]:
+                speed: float, time_scale: float = DEFAULT_TIME_SCALE) -> list[Fault]:
     """The faults of one run, in the order they are met: server kills spread over every phase
     (round robin, so each phase gets its share), gateway and headset restarts in phases where
     they matter, sets and delays drawn from `seed`. A `paused` kill follows a server kill."""
@@ -111,10 +112,9 @@ def plan_faults(seed: int, kills: int, gateway_restarts: int, headset_restarts: 
 
     def fault(kind: str, phase: str) -> Fault:
         states, in_set, longest, unit = PHASES[phase]
-        wall = longest / speed if unit == "sim" else longest
+        wall = longest if unit == "wall" else longest * (time_scale if unit == "procedure" else 1.0) / speed
         return Fault(kind, phase, rng.randrange(n_sets) if in_set else None, rng.uniform(0.0, wall))
 
-    kinds = ["server"] * kills + ["gateway"] * gateway_restarts + ["headset"] * headset_restarts
     faults = []
     for i in range(kills):
         faults.append(fault("server", names[i % len(names)]))
@@ -122,7 +122,6 @@ def plan_faults(seed: int, kills: int, gateway_restarts: int, headset_restarts: 
         faults.append(fault("gateway", GATEWAY_PHASES[i % len(GATEWAY_PHASES)]))
     for i in range(headset_restarts):
         faults.append(fault("headset", HEADSET_PHASES[i % len(HEADSET_PHASES)]))
-    assert len(faults) == len(kinds)
     ordered = sorted((f for f in faults if f.phase != "paused"), key=_order)
     # A `paused` kill goes right after a server kill where the robot is in use, so it hits the
     # restarted server while it applies the condition again: the one nearest its drawn set.
@@ -157,8 +156,9 @@ class Outcome:
 class Stack:
     """The three processes of one session, on fixed loopback ports so each can be started again."""
 
-    def __init__(self, work: Path, speed: float, seed: int, n_sets: int, out: Callable[[str], None]) -> None:
-        self.work, self.speed, self.seed, self.out = work, speed, seed, out
+    def __init__(self, work: Path, speed: float, seed: int, n_sets: int, out: Callable[[str], None],
+                 time_scale: float = DEFAULT_TIME_SCALE) -> None:
+        self.work, self.speed, self.seed, self.out, self.time_scale = work, speed, seed, out, time_scale
         self.data = work / "data"
         self.logs = work / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -186,7 +186,7 @@ class Stack:
     def make_session(self) -> None:
         self.pid = self.comanip("participant", "new", "--study", str(self.study_path), "--data", str(self.data)).split()[0]
         self.sid = self.comanip("session", "new", "--study", str(self.study_path), "--data", str(self.data),
-                                "--participant", self.pid).strip()
+                                "--participant", self.pid, "--time-scale", f"{self.time_scale:g}").strip()
 
     def start_gateway(self) -> None:
         if self.gateway is None:
@@ -315,16 +315,16 @@ class Aborted(Exception):
 
 
 def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *, speed: float = DEFAULT_SPEED,
-        n_sets: int = DEFAULT_SETS, seed: int = 1, work: Path | None = None, out: Callable[[str], None] = print) -> Outcome:
+        n_sets: int = DEFAULT_SETS, time_scale: float = DEFAULT_TIME_SCALE, seed: int = 1, work: Path | None = None, out: Callable[[str], None] = print) -> Outcome:
     """Run one session through the planned faults; see the module docstring."""
     outcome = Outcome()
-    faults = plan_faults(seed, kills, gateway_restarts, headset_restarts, n_sets, speed)
+    faults = plan_faults(seed, kills, gateway_restarts, headset_restarts, n_sets, speed, time_scale)
     tmp = None
     if work is None:
         tmp = tempfile.TemporaryDirectory(prefix="comanip-faults-")
         work = Path(tmp.name)
     t0 = time.monotonic()
-    stack = Stack(Path(work), speed, seed, n_sets, out)
+    stack = Stack(Path(work), speed, seed, n_sets, out, time_scale)
 
     def say(line: str) -> None:
         out(f"[{time.monotonic() - t0:6.1f} s] {line}")
@@ -333,7 +333,8 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
     try:
         stack.make_session()
         watch = Watch(stack.data, stack.sid)
-        say(f"session {stack.sid} of {stack.pid}: {n_sets} set(s), speed {speed:g}, {len(faults)} faults "
+        say(f"session {stack.sid} of {stack.pid}: {n_sets} set(s), speed {speed:g}, procedure waits x{time_scale:g}, "
+            f"{len(faults)} faults "
             f"({kills} server, {gateway_restarts} gateway, {headset_restarts} headset), work in {work}")
         stack.start_gateway()
         stack.start_headset()
@@ -540,6 +541,8 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"the run's simulated clock, times real time (default {DEFAULT_SPEED:g})")
     parser.add_argument("--sets", type=int, default=DEFAULT_SETS,
                         help=f"sets of the paper's study to run (default {DEFAULT_SETS})")
+    parser.add_argument("--time-scale", type=float, default=DEFAULT_TIME_SCALE,
+                        help=f"the procedure's own waits, times (session new --time-scale; default {DEFAULT_TIME_SCALE:g})")
     parser.add_argument("--seed", type=int, default=1, help="seed of the fault plan and the simulated participant")
     parser.add_argument("--work", type=Path, help="keep everything (data, logs) in this folder")
     args = parser.parse_args(argv)
@@ -549,7 +552,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.work is not None:
         args.work.mkdir(parents=True, exist_ok=True)
     outcome = run(args.kills, args.gateway_restarts, args.headset_restarts, speed=args.speed, n_sets=args.sets,
-                  seed=args.seed, work=args.work)
+                  time_scale=args.time_scale, seed=args.seed, work=args.work)
     return 0 if outcome.ok else 1
 
 
