@@ -585,6 +585,19 @@ def test_a_gateway_restart_mid_task_aborts_and_applies_the_condition_again(study
     assert d.go()["attempt"] == running["attempt"] + 1
 
 
+def test_a_gateway_restart_where_no_condition_is_in_force_is_only_journaled(study):
+    d = Driver(study)
+    _to_tlx(d)
+    d.gateway = GatewaySeen(5000, "RUNNING", (), "B")
+    d.wait(0.001)
+    d.gateway, d.gateway_tick = GatewaySeen(3, "DISARMED", (), None), 3
+    steps = d.wait(0.001)
+    assert [r.event for st in steps for r in st.records if isinstance(r, EventRecord)] == ["gateway_reset"]
+    assert d.engine.state == "tlx" and not d.engine.paused and d.engine.change is None
+    assert d.tlx().accepted and d.engine.state == "applying_condition"  # the next set applies its own condition
+    assert d.engine.awaited_purpose.startswith("set_condition:")
+
+
 def test_reapply_is_refused_where_no_condition_is_in_force(study):
     d = Driver(study)
     step = d.do("reapply_condition")
