@@ -2,7 +2,7 @@
 
 The sessions are run end to end with the integration harness (the real `comanip gateway --sim` and
 a simulated headset on loopback, on one sped-up clock, recording on), each the paper's procedure
-cut to its first three sets (B, soft-centre, B in the counterbalanced order), so the analysis reads
+cut to its first two sets (B and soft-centre in the counterbalanced order), so the analysis reads
 what a lab's data directory really holds: study.db, the session folders, session.mcap and the
 exported tables.
 """
@@ -22,8 +22,8 @@ from test_session_integration import (AUTO, PAPER, Peers, ScriptedPolicy, comani
                                       start_server)
 
 pytestmark = pytest.mark.timeout(900)  # the module's fixture runs two whole (short) sessions first
-PARTICIPANTS = 2
-SETS = 3  # the paper's first three sets: B, soft-centre and B again, in each participant's order
+PARTICIPANTS = 1
+SETS = 2  # the paper's first two sets: B and soft-centre, in the participant's order
 COMPARED = ("B", "soft-centre")
 GROUPS = {"t_x±": ("t_x+", "t_x-"), "t_y±": ("t_y+", "t_y-"), "t_xy±±": ("t_xy++", "t_xy--"),
           "t_xy±∓": ("t_xy+-", "t_xy-+")}  # fmt: skip
@@ -47,7 +47,7 @@ def study(tmp_path_factory) -> tuple[Path, list[SessionPlan]]:
 
     root = tmp_path_factory.mktemp("simulated_study")
     data = root / "data"
-    study_file = demo_study(PAPER, SETS, root / "paper-3-sets.yaml")
+    study_file = demo_study(PAPER, SETS, root / "paper-2-sets.yaml")
     plans: list[SessionPlan] = []
     for k in range(PARTICIPANTS):
         _, sid = new_session(data, study_file)
@@ -107,7 +107,7 @@ def test_the_default_analysis_of_a_recorded_study_writes_every_table_and_figure(
 
     analysed_sets = sum(1 for p in plans for s in p.sets if s.counts_for_analysis)
     tasks_per_set = {len(s.tasks) for p in plans for s in p.sets}
-    assert analysed_sets == PARTICIPANTS * 2 and tasks_per_set == {8}  # B twice in the first 3 sets, 8 tasks each
+    assert analysed_sets == PARTICIPANTS * 1 and tasks_per_set == {8}  # B once in the first 2 sets, 8 tasks each
     want = expected_n(plans, "B")
     assert want["Overall"] == analysed_sets * 8
     times = {r["task"]: r for r in read(out / "tables" / "completion_time_s_by_condition.csv")}

@@ -34,9 +34,13 @@ from unity_bridge.headset_sim import HeadsetSim, ScriptedPolicy
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "studies" / "paper.yaml"
 AUTO = ROOT / "experiment_server" / "testing" / "auto_operator.yaml"
-SPEED = 2.0  # the whole stack, N times real time on one simulated clock (what a busy 2-core machine holds)
-FULL_SESSION = os.environ.get("COMANIP_TEST_FULL_SESSION") == "1"  # all 16 x 8 (about 8 min at SPEED)
-PAPER_SETS = 16 if FULL_SESSION else 4
+# The whole stack on one clock, SPEED times real time. The simulated robot costs about 1 ms of CPU
+# per 5 ms tick on this class of machine, so a busy 2-core PC holds the safety bounds (100 ms ODrive
+# watchdogs, 200 ms deadman: N times tighter in wall time) at real time only; COMANIP_TEST_SPEED
+# raises it on a faster machine. docs/performance.md has what was measured.
+SPEED = float(os.environ.get("COMANIP_TEST_SPEED", "1"))
+FULL_SESSION = os.environ.get("COMANIP_TEST_FULL_SESSION") == "1"  # all 16 x 8 (about 25 min at speed 1)
+PAPER_SETS = 16 if FULL_SESSION else 2
 PROCEDURE_SCALE = "0.2"  # the procedure's own waits (pauses, dwell), a study-design knob; no safety bound
 DEADLINE_S = 600  # a hung server fails the test instead of hanging the suite
 
@@ -225,8 +229,9 @@ class FirstAnswerWrong(ScriptedPolicy):
 
 @pytest.mark.timeout(DEADLINE_S + 120)
 def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
-    """The paper's procedure end to end: its first PAPER_SETS sets (4: B, soft-centre, B, stiff-centre;
-    COMANIP_TEST_FULL_SESSION=1 runs all 16 x 8), the real gateway, every step of the procedure."""
+    """The paper's procedure end to end: its first PAPER_SETS sets (2: B, then soft-centre, so a
+    condition change between sets; COMANIP_TEST_FULL_SESSION=1 runs all 16 x 8), the real gateway,
+    every step of the procedure."""
     from experiment_server.demo import demo_study
 
     data = tmp_path / "data"
@@ -238,7 +243,7 @@ def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
     script.write_text(AUTO.read_text() + (
         "- {when: {state: task_go, set_index: 1, task_index: 3, attempt: 1}, after_s: 0.005, do: abort_task,"
         " args: {reason: test abort}}\n"
-        "- {when: {state: task_pause, set_index: 2, task_index: 5}, once: true, do: pause}\n"
+        "- {when: {state: task_pause, set_index: 1, task_index: 5}, once: true, do: pause}\n"
         "- {when: {state: task_pause}, do: note, once: true, args: {text: first pause}}\n"), encoding="utf-8")
     log = tmp_path / "serve.log"
     proc = start_server(data, sid, script, p, log)
@@ -269,11 +274,11 @@ def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
 
 @pytest.mark.timeout(DEADLINE_S + 120)
 def test_sigkill_at_any_point_then_resume_loses_nothing_and_counts_nothing_twice(tmp_path, peers):
-    """Seven SIGKILLs of the server over a 3-set session (the paper's procedure, its first 3 sets)."""
+    """Seven SIGKILLs of the server over a 2-set session (the paper's procedure, its first 2 sets)."""
     from experiment_server.demo import demo_study
 
     data = tmp_path / "data"
-    study = demo_study(PAPER, 3, tmp_path / "three-sets.yaml")
+    study = demo_study(PAPER, 2, tmp_path / "two-sets.yaml")
     pid, sid = new_session(data, study)
     p = peers(ScriptedPolicy(seed=2, answer_delay_s=0.15))
     script = AUTO  # its support_return rule waits a moment, so the kill there has a state to land in
@@ -298,8 +303,8 @@ def test_sigkill_at_any_point_then_resume_loses_nothing_and_counts_nothing_twice
         ("during a running task", just_went(3)),
         ("while waiting for the support to be returned", lambda: state()[0] == "support_return"),
         ("during the TLX", lambda: state()[0] == "tlx" and state()[2] >= 8),
-        ("in the pause between tasks", lambda: state()[0] == "task_pause" and state()[2] >= 12),
-        ("during a running task, later", just_went(18)),
+        ("in the pause between tasks", lambda: state()[0] == "task_pause" and state()[2] >= 10),
+        ("during a running task, later", just_went(12)),
         ("during the post-study survey", lambda: state()[0] == "post_survey"),
     ]
 
