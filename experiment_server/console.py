@@ -222,9 +222,11 @@ class ScriptedOperator:
                 continue  # as an operator does: wait for the gateway's answer before the next command
             if not rule.matches(view):
                 rule._situation = None
+                rule._done_for = None  # a situation that ends and comes back is a new one
                 continue
             if rule._situation != sit:
                 rule._situation, rule._since = sit, now
+                rule._done_for = None
             if rule._done_for == sit or now - rule._since < rule.after_s or now < rule._next_try:
                 continue
             # A gateway command's outcome comes later, from the gateway: instead of once per situation,

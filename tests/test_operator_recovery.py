@@ -166,6 +166,26 @@ def test_what_the_console_says_of_gateway_answers():
     assert lost.startswith("gateway zero: no answer from the gateway") and "refused" not in lost
 
 
+def test_a_script_rule_fires_again_when_its_situation_ends_and_comes_back():
+    """After a resume the robot stopped again and came back: the same situation, a new episode."""
+    from experiment_server.gateway_link import GatewayHealth
+    from experiment_server.runner import RunnerView
+
+    def view(supervisor: str) -> RunnerView:
+        return RunnerView("S-1", "P-1", "task_pause", True, "the robot stopped", 0, 1, 2, 8, "t_x+", None, "B", None,
+                          1.0, 2, ("headset-1",), GatewayHealth(True, True, supervisor, "B", (), (), 0.0), None, False,
+                          None)
+
+    clock = [0.0]
+    script = ScriptedOperator(parse_script([{"when": {"paused": True, "robot_ready": True}, "do": "resume"}]),
+                              clock=lambda: clock[0])
+    fired = []
+    for supervisor in ("RUNNING", "RUNNING", "ESTOP", "RUNNING"):
+        clock[0] += 1.0
+        fired += [a for a, _ in script.poll(view(supervisor))]
+    assert fired == ["resume", "resume"]  # once per stretch of the situation, not once for ever
+
+
 # ------------------------------------------------------------------ comanip serve, as a process
 
 
