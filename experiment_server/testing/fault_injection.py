@@ -78,6 +78,7 @@ PHASES: dict[str, tuple[tuple[str, ...], bool, float, str]] = {
 }
 RECURRING = {"applying_condition", "task_go", "task_pause"}  # seen again if a delay overshoots
 REAPPLIED = ("familiarization", "applying_condition", "task_go", "task_pause")  # a restart re-applies the condition
+TASK_PHASES = ("task_go", "task_pause")  # met once per task: a fault there picks its task
 GATEWAY_PHASES = ("familiarization", "applying_condition", "task_go", "task_pause", "tlx")
 HEADSET_PHASES = ("pre_survey", "familiarization", "task_go", "task_pause", "tlx", "post_survey")
 
@@ -90,20 +91,24 @@ class Fault:
     phase: str
     set_index: int | None
     delay_s: float
+    task_index: int | None = None  # for a phase met at every task: at this task or a later one
 
     def where(self) -> str:
-        return self.phase + ("" if self.set_index is None else f" of set {self.set_index + 1}")
+        at = "" if self.set_index is None else f" of set {self.set_index + 1}"
+        return self.phase + at + ("" if self.task_index is None else f" (task {self.task_index + 1} or later)")
 
 
 def _order(f: Fault) -> tuple[int, int]:
     names = list(PHASES)
     if f.set_index is None:
-        return (0 if names.index(f.phase) < names.index("applying_condition") else 2, names.index(f.phase))
-    return (1, f.set_index * len(names) + names.index(f.phase))
+        return (0 if names.index(f.phase) < names.index("applying_condition") else 2, names.index(f.phase), 0)
+    in_tasks = f.phase in TASK_PHASES or f.phase == "paused"
+    slot = names.index("task_go") if in_tasks else names.index(f.phase)  # task phases interleave task by task
+    return (1, f.set_index * len(names) + slot, f.task_index or 0)
 
 
 def plan_faults(seed: int, kills: int, gateway_restarts: int, headset_restarts: int, n_sets: int,
-                speed: float, time_scale: float = DEFAULT_TIME_SCALE) -> list[Fault]:
+                speed: float, time_scale: float = DEFAULT_TIME_SCALE, n_tasks: int = 8) -> list[Fault]:
     """The faults of one run, in the order they are met: server kills spread over every phase
     (round robin, so each phase gets its share), gateway and headset restarts in phases where
     they matter, sets and delays drawn from `seed`. A `paused` kill follows a server kill."""
@@ -113,7 +118,8 @@ def plan_faults(seed: int, kills: int, gateway_restarts: int, headset_restarts: 
     def fault(kind: str, phase: str) -> Fault:
         states, in_set, longest, unit = PHASES[phase]
         wall = longest if unit == "wall" else longest * (time_scale if unit == "procedure" else 1.0) / speed
-        return Fault(kind, phase, rng.randrange(n_sets) if in_set else None, rng.uniform(0.0, wall))
+        task = rng.randrange(n_tasks) if phase in TASK_PHASES else None
+        return Fault(kind, phase, rng.randrange(n_sets) if in_set else None, rng.uniform(0.0, wall), task)
 
     faults = []
     for i in range(kills):
@@ -131,7 +137,7 @@ def plan_faults(seed: int, kills: int, gateway_restarts: int, headset_restarts: 
         if not hosts:
             hosts = [i for i, f in enumerate(ordered) if f.kind == "server"] or [len(ordered) - 1]
         at = min(hosts, key=lambda i: (abs((ordered[i].set_index or 0) - (p.set_index or 0)), -i))
-        ordered.insert(at + 1, Fault(p.kind, p.phase, ordered[at].set_index, p.delay_s))
+        ordered.insert(at + 1, Fault(p.kind, p.phase, ordered[at].set_index, p.delay_s, ordered[at].task_index))
     return ordered
 
 
@@ -286,6 +292,8 @@ STATE_RANK = {name: i for i, name in enumerate((
 def _in_phase(now: dict[str, Any], fault: Fault) -> bool:
     states, in_set, _, _ = PHASES[fault.phase]
     if in_set and now["set_index"] != fault.set_index:
+        return False
+    if fault.task_index is not None and (now["task_index"] is None or now["task_index"] < fault.task_index):
         return False
     if fault.phase == "paused":
         return now["paused"]
