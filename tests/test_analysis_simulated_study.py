@@ -136,7 +136,8 @@ def test_the_default_analysis_of_a_recorded_study_writes_every_table_and_figure(
     for item in differential:  # every participant answered before and after, so every change is paired
         assert survey[item]["scale"] == "semantic_differential_7"
         assert (survey[item]["pre_n"], survey[item]["post_n"], survey[item]["change_n"]) == (str(PARTICIPANTS),) * 3
-    assert any(float(survey[i]["pre_sd"]) > 0 for i in differential)  # the seeds gave different answers
+    if PARTICIPANTS > 1:  # a spread needs two people
+        assert any(float(survey[i]["pre_sd"]) > 0 for i in differential)  # the seeds gave different answers
     assert "Dangerous (1) - Safe (7)" in (out / "tables" / "survey_pre_post.md").read_text(encoding="utf-8")
 
 

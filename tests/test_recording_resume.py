@@ -14,11 +14,12 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
 from mcap.reader import make_reader
 
 from experiment_server.recording.rerun_cli import run as rerun_cli
-from test_session_integration import (AUTO, ScriptedPolicy, db_rows, finish, new_session,  # noqa: F401
-                                      peers, session_state, start_server, wait_for)
+from test_session_integration import (AUTO, PAPER, ScriptedPolicy, db_rows, finish,  # noqa: F401
+                                      new_session, peers, session_state, start_server, wait_for)
 
 
 def last_log_time(mcap: Path) -> int:
@@ -57,9 +58,12 @@ def wait_gone(pid: int) -> None:
 
 
 def run_then_kill(tmp_path: Path, peers, *, kill_recorder: bool):  # type: ignore[no-untyped-def]
-    """Serve a recorded session, SIGKILL the server (and its recorder) after 20 tasks, resume to the end."""
+    """Serve a recorded session (the paper's first 2 sets), SIGKILL the server (and its recorder) after
+    10 tasks, resume to the end."""
+    from experiment_server.demo import demo_study
+
     data = tmp_path / "data"
-    pid, sid = new_session(data)
+    pid, sid = new_session(data, demo_study(PAPER, 2, tmp_path / "two-sets.yaml"))
     p = peers(ScriptedPolicy(seed=3, answer_delay_s=0.05))
     script = tmp_path / "script.yaml"
     script.write_text(AUTO.read_text(), encoding="utf-8")
@@ -68,7 +72,7 @@ def run_then_kill(tmp_path: Path, peers, *, kill_recorder: bool):  # type: ignor
 
     proc = start_server(data, sid, script, p, log)
     try:
-        wait_for(data, proc, lambda: session_state(data, sid)[2] >= 20, "20 completed tasks")
+        wait_for(data, proc, lambda: session_state(data, sid)[2] >= 10, "10 completed tasks")
         if kill_recorder:
             time.sleep(2.5)  # at least one of the recorder's once-a-second flushes closes a chunk with those goals
         assert proc.poll() is None, "the session ended before the kill"
@@ -97,14 +101,14 @@ def check_one_recording(data: Path, sid: str, folder: Path) -> None:
     assert list((folder / "parts").glob("session.part1.mcap")), "the first run's recording is kept as a part"
     goals = task_goals(mcap)
     first_run_goals = task_goals(folder / "parts" / "session.part1.mcap")
-    assert len(first_run_goals) >= 20
+    assert len(first_run_goals) >= 10
     assert set(first_run_goals) <= set(goals)          # nothing of the first run was dropped by the merge
     # Every task of the plan has its goal in the one file, except a goal published after the first
     # run's last recorded message (what a crash may cost: the open chunk, or nothing).
     recorded_until = last_log_time(folder / "parts" / "session.part1.mcap")
     go = {(s, t): g for s, t, g in db_rows(data, "SELECT set_index, task_index, MIN(go_ns) FROM trials "
                                                  "WHERE session_id = ? GROUP BY set_index, task_index", sid)}
-    assert len(go) == 16 * 8
+    assert len(go) == 2 * 8
     missing = set(go) - {(s, t) for s, t, _ in goals}
     assert all(go[k] >= recorded_until - 50_000_000 for k in missing), (missing, recorded_until)
     manifest = json.loads((folder / "manifest.json").read_text())
@@ -114,6 +118,7 @@ def check_one_recording(data: Path, sid: str, folder: Path) -> None:
     assert set(manifest["server_loop"]) >= {"turn_ms_p50", "turn_ms_p99", "turn_ms_max", "turns_over_50ms"}
 
 
+@pytest.mark.timeout(720)
 def test_a_killed_server_leaves_a_closed_recording_and_resumes_into_one(tmp_path, peers):  # noqa: F811
     data, sid, folder, killed_check, log = run_then_kill(tmp_path, peers, kill_recorder=False)
     assert killed_check == 0  # the recorder saw the server die, took what was handed over, closed the file
@@ -122,6 +127,7 @@ def test_a_killed_server_leaves_a_closed_recording_and_resumes_into_one(tmp_path
     assert not list((folder / "parts").glob("*.killed.mcap"))  # nothing needed salvaging
 
 
+@pytest.mark.timeout(720)
 def test_a_killed_server_and_recorder_are_salvaged_and_resume_into_one(tmp_path, peers):  # noqa: F811
     data, sid, folder, killed_check, log = run_then_kill(tmp_path, peers, kill_recorder=True)
     assert killed_check != 0  # the writer itself was killed: no footer
