@@ -57,7 +57,8 @@ DEFAULT_SPEED = 4.0  # the deadman's 200 ms is 50 ms of wall time: a busy test m
 DEFAULT_SETS = 1  # one set of the paper's 8 tasks has every phase (its condition is applied after the familiarization)
 DEFAULT_TIME_SCALE = 0.2  # the procedure's own waits (countdown, settling, dwell) shortened, as the other session tests do
 POLL_S = 0.01  # how often the study database is looked at
-WAIT_S = 300.0  # hang guard (wall seconds) for any one wait: a stuck session fails the run, it never hangs it
+STUCK_S = 120.0  # a session that commits no step for this long (wall seconds) is stuck, not slow
+WAIT_S = 300.0  # hang guard (wall seconds) for a process to start or end
 
 # The phases a fault can hit, in the order of the procedure. Per phase: the session states it is,
 # whether it belongs to a set, and the longest random delay after the phase is seen that still
@@ -355,8 +356,9 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
                 raise Aborted(f"the gateway exited:\n{stack.gateway.tail()}")
 
         def wait_until(cond: Callable[[dict[str, Any]], bool], what: str) -> dict[str, Any]:
-            end = time.monotonic() + WAIT_S
-            while time.monotonic() < end:
+            """Until `cond` holds. A session that commits nothing for STUCK_S is stuck (a slow one is not)."""
+            steps, since = -1, time.monotonic()
+            while True:
                 alive()
                 try:
                     now = watch.now()
@@ -365,9 +367,12 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
                     continue
                 if cond(now):
                     return now
+                if now["steps"] != steps:
+                    steps, since = now["steps"], time.monotonic()
+                elif time.monotonic() - since > STUCK_S:
+                    raise Aborted(f"stuck: nothing committed for {STUCK_S:g} s while waiting for {what}; last {now}\n"
+                                  f"{stack.tail('serve.log')}")
                 time.sleep(POLL_S)
-            raise Aborted(f"timed out ({WAIT_S:g} s) waiting for {what}; last {watch.now()}\n"
-                          f"{stack.tail('serve.log')}")
 
         for n, fault in enumerate(faults, 1):
             delay = fault.delay_s
