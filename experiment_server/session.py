@@ -37,7 +37,10 @@ stream's tick went back) or the operator's `reapply_condition`, in a state where
 in force (`CONDITION_STATES`), the session pauses and re-applies the condition in the order the
 gateway accepts — clear a stop the server's absence latched (`deadman`, `server_lost`,
 `server_stalled`), the study's steps (set_condition, MRAC settle/freeze,
-zero), arm — and only then does `resume` succeed.
+zero), arm — and only then does `resume` succeed. After a server restart mid-set, a gateway that
+still reports the condition kept it and its rest pose: it is only cleared and armed (the whole
+condition follows if it refuses to arm), so the rest pose is not taken again mid-set.
+An aborted attempt takes its goal away (`task_goal` with no goal) until the next attempt's go.
 """
 
 from __future__ import annotations
@@ -935,6 +938,11 @@ class Engine:
         c["retry_ns"] = now_ns + int(self.study.retry_s * 1e9)
         out.records.append(EventRecord("condition_refused", ctx["state"],
                                        {"purpose": c["pending"], "reason": c["refusal"]}))
+        if c.get("arming_kept"):
+            # The gateway would not arm with what it kept (no condition, no p_{b->e,0}): apply it all.
+            c["arming_kept"] = False
+            c["step"] = next(i for i, st in enumerate(c["steps"]) if st.get("study"))
+            self._a_send_change_step(ctx, e, now_ns, out)
 
     def _change_target(self, ctx: dict[str, Any]) -> tuple[str, str, str]:
         """(target, condition name, why) of the condition in force or being applied in this state."""
@@ -945,17 +953,27 @@ class Engine:
 
     def _begin_change(self, ctx: dict[str, Any], now_ns: int, out: _Out, *, cause: str = "") -> None:
         """Start applying the state's condition: clear a deadman stop, the study's steps, and for a
-        recovery (`cause` given) arm at the end. An application already running is replaced."""
+        recovery (`cause` given) arm at the end. An application already running is replaced.
+
+        After a server restart in a state past the application (the familiarization, a set's
+        tasks), a gateway that still reports the condition kept it, and p_{b->e,0} with it: the
+        server then clears the stop and arms, and applies the whole condition only if the gateway
+        refuses to arm. Zeroing again mid-set would take the rest pose wherever the participant
+        holds the CMO (the paper zeroes with the support under it, before the set)."""
         target, name, why = self._change_target(ctx)
         steps: list[dict[str, Any]] = [{"command": "clear_estop", "only_after": DEADMAN_STOP}]
         for st in self.study.condition_change:
-            steps.append({"command": st.command} if st.command is not None else {"wait_s": self.study.change_wait_s(st)})
+            steps.append({"command": st.command, "study": True} if st.command is not None
+                         else {"wait_s": self.study.change_wait_s(st), "study": True})
         if cause:
-            steps.append({"command": "arm"})
+            steps.append({"command": "arm", "final": True})
         ctx["changes"] += 1
         ctx["change"] = {"serial": ctx["changes"], "target": target, "condition": name, "why": why,
                          "recovery": bool(cause), "cause": cause, "steps": steps, "step": 0, "pending": None,
-                         "retry_ns": None, "wait_ns": None, "refusal": ""}
+                         "retry_ns": None, "wait_ns": None, "refusal": "",
+                         "arm_if_kept": cause == "a server restart"
+                         and ctx["state"] not in ("familiarization_setup", "applying_condition"),
+                         "arming_kept": False}
         self._a_send_change_step(ctx, None, now_ns, out)
 
     def _clear_outcome(self, c: Mapping[str, Any]) -> tuple[str, str]:
@@ -982,6 +1000,12 @@ class Engine:
             step = c["steps"][c["step"]]
             c["pending"] = None
             c["retry_ns"] = c["wait_ns"] = None
+            if step.get("study") and c.get("arm_if_kept"):
+                c["arm_if_kept"] = False
+                if self._gateway is not None and self._gateway.condition == c["condition"]:
+                    c["arming_kept"] = True  # the gateway kept the condition: arm it as it is
+                    c["step"] = len(c["steps"]) - 1
+                    continue
             if "wait_s" in step:
                 c["wait_ns"] = now_ns + int(round(step["wait_s"] * 1e9))
                 return
@@ -1061,6 +1085,8 @@ class Engine:
             reason = f"operator_abort: {e.args['reason']}"
         out.records.append(TrialEnd(t["set_index"], t["task_index"], t["attempt"], "aborted", now_ns, reason=reason))
         ctx["trial"] = None
+        # The attempt is over: no goal is shown (nor followed) until the next attempt's "go".
+        out.actions.append(Publish("task_goal", _goal_payload(None, None, ctx)))
 
     def _a_restart_countdown(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
         self._start_timer(ctx, "pause", self.study.pause_s, now_ns)

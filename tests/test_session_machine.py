@@ -471,9 +471,10 @@ def test_restart_mid_task_makes_a_new_attempt_after_the_condition_is_applied_aga
     d.ready()
     refused = d.do("resume")
     assert not refused.accepted and "re-applying" in refused.reason and "after a server restart" in refused.reason
-    # the gateway latched its deadman while the server was away: the server clears it, then re-applies
+    # the gateway latched its deadman while the server was away, and kept the condition (and with it
+    # p_{b->e,0}: the rest pose is not taken again mid-set): the server clears the stop and arms
     d.gateway = GatewaySeen(1, "ESTOP", DEADMAN, "B")
-    assert reapply(d) == ["clear_estop", "set_condition", "mrac_settle", "mrac_freeze", "zero", "arm"]
+    assert reapply(d) == ["clear_estop", "arm"]
     assert [r.event for r in d.records(EventRecord)].count("condition_reapplied") == 1
     assert e2.paused and d.do("resume").accepted
     again = d.go()
@@ -528,6 +529,39 @@ def test_a_stop_the_server_did_not_cause_waits_for_the_operator(study):
     # the operator clears it; the server sees the gateway out of ESTOP and goes on
     assert d.sent(d.do("gateway", command="clear_estop")) == ["clear_estop"]
     d.gateway = GatewaySeen(1, "DISARMED", (), "B")
+    assert [c for st in d.wait(0.001) for c in d.sent(st)] == ["arm"]  # it kept the condition
+
+
+def test_an_aborted_attempt_takes_its_goal_away_until_the_next_go(study):
+    d = Driver(study)
+    d.to_support_removal()
+    d.do("confirm_support_removed")
+    d.go()
+    step = d.do("abort_task", reason="let go")
+    goals = [a.payload for a in step.actions if isinstance(a, Publish) and a.type == "task_goal"]
+    assert [g["goal"] for g in goals] == [None]
+    d.wait(study.pause_s + 0.001)
+    again = [a.payload for a in d.steps[-1].actions if isinstance(a, Publish) and a.type == "task_goal"]
+    assert again and again[-1]["goal"] is not None and again[-1]["attempt"] == 2
+
+
+def test_after_a_server_restart_a_gateway_that_will_not_arm_gets_the_whole_condition(study):
+    d = Driver(study)
+    d.to_support_removal()
+    d.do("confirm_support_removed")
+    d.go()
+    d.engine = Engine(study, d.plan, session_id="S-1", participant_id="P-TEST01", snapshot=d.engine.snapshot())
+    d.gateway = GatewaySeen(1, "DISARMED", (), "B")
+    d.do("restarted")
+    assert [c for st in d.wait(0.001) for c in d.sent(st)] == ["arm"]
+    step = d.ack_condition(ok=False, reason="refused: cannot arm: p_{b->e,0} not captured (send zero first)",
+                           supervisor="DISARMED")
+    assert d.sent(step) == ["set_condition"]  # at once: the refusal says what is missing
+    assert reapply(d) == ["mrac_settle", "mrac_freeze", "zero", "arm"]
+    # a gateway that reports another condition (or none) gets the whole condition from the start
+    d.engine = Engine(study, d.plan, session_id="S-1", participant_id="P-TEST01", snapshot=d.engine.snapshot())
+    d.gateway = GatewaySeen(2, "DISARMED", (), "A")
+    d.do("restarted")
     assert [c for st in d.wait(0.001) for c in d.sent(st)] == ["set_condition"]
 
 
