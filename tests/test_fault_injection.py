@@ -35,6 +35,24 @@ def test_the_plan_spreads_the_kills_over_every_phase_and_is_the_same_for_a_seed(
     assert order == sorted(order)  # in the order of the procedure, set by set
 
 
+def test_a_fault_waits_for_its_phase_and_knows_when_the_session_is_past_it():
+    from experiment_server.testing.fault_injection import Fault, _in_phase, _past
+
+    pause = Fault("server", "task_pause", 0, 0.1, 3)  # the pause before the 4th task of set 1, or a later one
+    at = {"status": "running", "state": "task_pause", "paused": False, "set_index": 0, "task_index": 1,
+          "running": False, "steps": 9}
+    assert not _in_phase(at, pause) and not _past(at, pause, 2)
+    assert _in_phase({**at, "task_index": 5}, pause)
+    assert not _past({**at, "state": "task_go", "task_index": 5}, pause, 2)  # the pause comes again
+    assert _past({**at, "state": "support_return", "task_index": 7}, pause, 2)
+    assert _past({**at, "state": "applying_condition", "set_index": 1, "task_index": None}, pause, 2)
+    assert not _in_phase({**at, "task_index": 5, "paused": True}, pause)  # a paused countdown is another phase
+    consent = Fault("server", "consent", None, 0.1)
+    assert _past({**at, "state": "pre_survey", "set_index": None}, consent, 2)
+    post = Fault("server", "post_survey", None, 0.1)
+    assert not _past({**at, "state": "tlx", "set_index": 1}, post, 2) and _past({**at, "status": "completed"}, post, 2)
+
+
 @pytest.mark.timeout(3600)  # a hang guard for the run as a whole; each of its waits has its own
 def test_every_fault_leaves_a_way_forward(tmp_path):
     lines: list[str] = []

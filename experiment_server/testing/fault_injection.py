@@ -316,6 +316,8 @@ def _past(now: dict[str, Any], fault: Fault, n_sets: int) -> bool:
     if fault.phase == "paused":
         return at[0] > (fault.set_index if fault.set_index is not None else n_sets)
     fault_set = fault.set_index if in_set else (n_sets - 1 if fault.phase == "post_survey" else -1)
+    if fault.phase in TASK_PHASES:  # the pause and the task alternate until the set's last task
+        states = TASK_PHASES
     return at > (fault_set, max(STATE_RANK[st] for st in states))
 
 
