@@ -40,7 +40,7 @@ gateway accepts — clear a stop the server's absence latched (`deadman`, `serve
 zero), arm — and only then does `resume` succeed. After a server restart mid-set, a gateway that
 still reports the condition kept it and its rest pose: it is only cleared and armed (the whole
 condition follows if it refuses to arm), so the rest pose is not taken again mid-set.
-An aborted attempt takes its goal away (`task_goal` with no goal) until the next attempt's go.
+An aborted attempt, and a pause, take the goal away (`task_goal` with no goal) until the next go.
 """
 
 from __future__ import annotations
@@ -1108,6 +1108,8 @@ class Engine:
             t["remaining_ns"] = max(0, t["deadline_ns"] - now_ns)
             t["deadline_ns"] = None
         out.records.append(EventRecord("paused", ctx["state"], {"reason": ctx["pause_reason"]}))
+        # No goal while paused: the participant waits (and holds still while a condition is re-applied).
+        out.actions.append(Publish("task_goal", _goal_payload(None, None, ctx)))
         out.actions.append(Publish("ui_prompt", _prompt("instruction", "Paused. Please wait.")))
 
     def _a_resume(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:

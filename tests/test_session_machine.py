@@ -532,7 +532,7 @@ def test_a_stop_the_server_did_not_cause_waits_for_the_operator(study):
     assert [c for st in d.wait(0.001) for c in d.sent(st)] == ["arm"]  # it kept the condition
 
 
-def test_an_aborted_attempt_takes_its_goal_away_until_the_next_go(study):
+def test_an_aborted_attempt_and_a_pause_take_the_goal_away_until_the_next_go(study):
     d = Driver(study)
     d.to_support_removal()
     d.do("confirm_support_removed")
@@ -543,6 +543,9 @@ def test_an_aborted_attempt_takes_its_goal_away_until_the_next_go(study):
     d.wait(study.pause_s + 0.001)
     again = [a.payload for a in d.steps[-1].actions if isinstance(a, Publish) and a.type == "task_goal"]
     assert again and again[-1]["goal"] is not None and again[-1]["attempt"] == 2
+    # a pause takes it away too (the participant waits); the next go shows a goal again
+    paused = d.do("pause")
+    assert [a.payload["goal"] for a in paused.actions if isinstance(a, Publish) and a.type == "task_goal"] == [None]
 
 
 def test_after_a_server_restart_a_gateway_that_will_not_arm_gets_the_whole_condition(study):
