@@ -1085,8 +1085,9 @@ class Engine:
             reason = f"operator_abort: {e.args['reason']}"
         out.records.append(TrialEnd(t["set_index"], t["task_index"], t["attempt"], "aborted", now_ns, reason=reason))
         ctx["trial"] = None
-        # The attempt is over: no goal is shown (nor followed) until the next attempt's "go".
-        out.actions.append(Publish("task_goal", _goal_payload(None, None, ctx)))
+        if e.name == "abort_task":  # (a pause or the end takes the goal away themselves)
+            # The attempt is over: no goal is shown (nor followed) until the next attempt's "go".
+            out.actions.append(Publish("task_goal", _goal_payload(None, None, ctx)))
 
     def _a_restart_countdown(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
         self._start_timer(ctx, "pause", self.study.pause_s, now_ns)
