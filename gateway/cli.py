@@ -30,7 +30,8 @@ from gateway.drivers.config import DEFAULT_PATH, HardwareConfigError, load_hardw
 from gateway.loop import GatewayLoop, LoopConfig, Pacer, Pacing, RealClock, SimClock, TickResult
 from gateway.loop import run as run_loop
 from gateway.supervisor import SupervisorLimits
-from protocols.links import GATEWAY_COMMAND_PORT, GATEWAY_STATE_PORT, HEADSET_STREAM_PORT, LOOPBACK
+from protocols.links import (GATEWAY_COMMAND_PORT, GATEWAY_STATE_PORT, HEADSET_STREAM_PORT, LOOPBACK, bind_host_option,
+                             connect_url_option, port_option)
 from protocols.timebase import Timebase
 
 log = logging.getLogger("comanip.gateway")
@@ -49,14 +50,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=200.0, help="control loop rate, Hz (default 200; docs/gateway.md says why)")
     parser.add_argument("--config", type=Path, default=DEFAULT_PATH, help="hardware configuration (default gateway/robot.yaml)")
     parser.add_argument("--limits", type=Path, help="YAML mapping of supervisor limits (SupervisorLimits fields) overriding the defaults")
-    parser.add_argument("--bind", default=LOOPBACK, help="address for the command port and state stream (off loopback needs CURVE keys)")
-    parser.add_argument("--command-port", type=int, default=GATEWAY_COMMAND_PORT, help="ROUTER port (0 = a free one)")
-    parser.add_argument("--state-port", type=int, default=GATEWAY_STATE_PORT, help="PUB port (0 = a free one)")
+    parser.add_argument("--bind", default=LOOPBACK, type=bind_host_option(),
+                        help="address, host name, interface name or * for the command port and state stream "
+                             "(off loopback needs CURVE keys)")
+    parser.add_argument("--command-port", type=port_option(allow_zero=True), default=GATEWAY_COMMAND_PORT,
+                        help="ROUTER port (0 = a free one)")
+    parser.add_argument("--state-port", type=port_option(allow_zero=True), default=GATEWAY_STATE_PORT,
+                        help="PUB port (0 = a free one)")
     parser.add_argument("--curve", choices=("auto", "on", "off"), default="auto", help="CURVE on the gateway's sockets (auto = whenever not on loopback)")
     parser.add_argument("--curve-secret", type=Path, help="the gateway's CURVE .key_secret file")
     parser.add_argument("--curve-allow", type=Path, help="directory holding the experiment server's public .key (the allow-list)")
     parser.add_argument("--goal-from", default=f"tcp://{LOOPBACK}:{HEADSET_STREAM_PORT}",
-                        help="with --sim: the experiment server's headset stream, whose task_goal the simulated participant follows")
+                        type=connect_url_option(HEADSET_STREAM_PORT),
+                        help="with --sim: the experiment server's headset stream, whose task_goal the simulated "
+                             "participant follows: tcp://host:port, host:port or host")
     parser.add_argument("--duration", type=float, help="stop after this many seconds (clock time)")
     parser.add_argument("--trace", type=Path, help="write one JSON line per tick (time, state, heartbeat, commands, CAN frames in --sim)")
     parser.add_argument("--seed", type=int, default=0, help="with --sim: the simulated participant's random seed")
@@ -204,10 +211,10 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
     signal.signal(signal.SIGINT, on_signal)
     try:
         if args.realtime:
-            from gateway.realtime import request_realtime
+            from protocols.realtime import request_realtime
 
             granted = request_realtime()
-            (log.info if granted.fifo and granted.mlock else log.warning)("%s", granted.line())
+            (log.info if granted.granted else log.warning)("%s", granted.line())
         faults = loop.connect()
         speed = f" speed {clock.speed:g}x" if clock.speed != 1.0 else ""
         print(f"gateway: command tcp://{args.bind}:{port.command_port} state tcp://{args.bind}:{port.state_port} "

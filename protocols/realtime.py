@@ -1,0 +1,83 @@
+"""`--realtime` (gateway and server): ask the kernel for real-time scheduling, say what was granted.
+
+Two requests, each of which may be refused without stopping the program (its own deadline pacing
+still holds; docs/gateway.md, docs/running-a-study.md):
+
+* ``SCHED_FIFO`` at ``priority`` for the calling thread (``os.sched_setscheduler`` with pid 0 is the
+  calling thread on Linux; needs CAP_SYS_NICE or an RLIMIT_RTPRIO, else EPERM): its wake-ups then
+  pre-empt every ordinary process on its core instead of waiting for the fair scheduler. With
+  ``inherit=False`` the policy carries ``SCHED_RESET_ON_FORK``, so threads and processes it starts
+  later (a console thread, the recorder process) stay ordinary: only the thread that asked is
+  real-time.
+* ``mlockall(MCL_CURRENT | MCL_FUTURE)`` through libc (needs CAP_IPC_LOCK or a large enough
+  RLIMIT_MEMLOCK): no page is paged out and faulted back in mid-tick. Process-wide, optional.
+
+This is the pattern ros2_control's realtime_tools use for their real-time thread. The priorities
+order the programs of one PC: the gateway's loop above the server's heartbeat thread above the
+server's session loop, all below the kernel's threaded interrupt handlers.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import errno
+import os
+from dataclasses import dataclass
+
+__all__ = ["DEFAULT_PRIORITY", "SERVER_LINK_PRIORITY", "SERVER_LOOP_PRIORITY", "RealtimeResult", "request_realtime"]
+
+DEFAULT_PRIORITY = 80  # the gateway's loop; below the kernel's threaded IRQ handlers (50..99 common; 99 watchdog)
+SERVER_LINK_PRIORITY = 70  # the server's gateway-link I/O thread: the deadman heartbeats
+SERVER_LOOP_PRIORITY = 60  # the server's session loop
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+@dataclass(frozen=True)
+class RealtimeResult:
+    fifo: bool
+    mlock: bool | None  # None: not asked for
+    notes: tuple[str, ...]
+    who: str = ""
+
+    @property
+    def granted(self) -> bool:
+        return self.fifo and self.mlock is not False
+
+    def line(self) -> str:
+        """One line for the console: what was asked, what was granted."""
+        got = [f"SCHED_FIFO {'granted' if self.fifo else 'refused'}"]
+        if self.mlock is not None:
+            got.append(f"mlockall {'granted' if self.mlock else 'refused'}")
+        who = f" {self.who}" if self.who else ""
+        return f"realtime{who}: " + ", ".join(got) + (f" ({'; '.join(self.notes)})" if self.notes else "")
+
+
+def request_realtime(priority: int = DEFAULT_PRIORITY, *, lock_memory: bool = True, inherit: bool = True,
+                     who: str = "") -> RealtimeResult:
+    """Make the calling thread SCHED_FIFO at `priority` (and lock memory); never raises."""
+    notes: list[str] = []
+    fifo = False
+    policy = os.SCHED_FIFO if inherit else os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
+        fifo = True
+    except PermissionError:
+        notes.append("SCHED_FIFO: EPERM, needs CAP_SYS_NICE or an rtprio limit (see docs/gateway.md)")
+    except (OSError, AttributeError) as exc:
+        notes.append(f"SCHED_FIFO: {exc}")
+    if not lock_memory:
+        return RealtimeResult(fifo, None, tuple(notes), who)
+    mlock = False
+    libc_name = ctypes.util.find_library("c")
+    if libc_name is None:
+        notes.append("mlockall: libc not found")
+    else:
+        libc = ctypes.CDLL(libc_name, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            mlock = True
+        else:
+            err = ctypes.get_errno()
+            hint = ", needs CAP_IPC_LOCK or a larger memlock limit" if err in (errno.EPERM, errno.ENOMEM) else ""
+            notes.append(f"mlockall: {errno.errorcode.get(err, err)}{hint}")
+    return RealtimeResult(fifo, mlock, tuple(notes), who)

@@ -1,0 +1,62 @@
+"""protocols/realtime.py: `--realtime` asks for SCHED_FIFO, never raises, and says what it got.
+
+Both outcomes are real here: as root (or with an rtprio limit) the thread becomes SCHED_FIFO; in a
+container without CAP_SYS_NICE it is refused with EPERM and the line says so.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+
+import pytest
+
+from protocols.realtime import request_realtime
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no sched_setscheduler on this OS")
+
+RESET = getattr(os, "SCHED_RESET_ON_FORK", 0)
+
+
+def _in_thread(fn):
+    out: dict = {}
+    t = threading.Thread(target=lambda: out.update(fn()))
+    t.start()
+    t.join()
+    return out
+
+
+def test_only_the_asking_thread_is_real_time_and_what_it_starts_is_not():
+    def ask() -> dict:
+        result = request_realtime(10, lock_memory=False, inherit=False, who="test")
+        child: dict = {}
+        t = threading.Thread(target=lambda: child.update(policy=os.sched_getscheduler(0)))
+        t.start()
+        t.join()
+        proc = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                              capture_output=True, text=True, check=True)
+        return {"result": result, "mine": os.sched_getscheduler(0), "thread": child["policy"],
+                "process": int(proc.stdout)}
+
+    got = _in_thread(ask)
+    result = got["result"]
+    assert result.mlock is None and "mlockall" not in result.line()
+    assert result.line().startswith("realtime test: SCHED_FIFO ")
+    if result.fifo:
+        assert got["mine"] & ~RESET == os.SCHED_FIFO
+        assert got["thread"] == os.SCHED_OTHER and got["process"] == os.SCHED_OTHER
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the test's own thread was not touched
+    else:
+        assert "refused" in result.line() and result.notes
+        assert got["mine"] == os.SCHED_OTHER
+
+
+def test_a_refusal_is_a_note_not_an_exception():
+    def ask() -> dict:
+        return {"result": request_realtime(1000, lock_memory=False, inherit=False)}  # no such priority
+
+    result = _in_thread(ask)["result"]
+    assert not result.fifo and not result.granted
+    assert "SCHED_FIFO" in result.notes[0] and "refused" in result.line()
