@@ -97,6 +97,9 @@ def _serve_options(p: argparse.ArgumentParser, *, session_positional: bool) -> N
                    help="run on a simulated clock N times faster than real time, with the gateway --sim and "
                         "headset-sim given the same --speed (every wait, rate and timeout scales alike)")
     p.add_argument("--script", type=Path, help="run non-interactively, driven by this operator script")
+    p.add_argument("--realtime", action="store_true",
+                   help="ask for SCHED_FIFO for the session loop and the gateway link's heartbeat thread (below "
+                        "the gateway's own loop), so other programs on a busy PC cannot delay them; says what it got")
     p.add_argument("--host", default="127.0.0.1", help="where the headset link binds (default 127.0.0.1)")
     p.add_argument("--headset-stream-port", type=int, default=5560)
     p.add_argument("--headset-request-port", type=int, default=5561)
@@ -288,7 +291,7 @@ def _serve(args: argparse.Namespace) -> int:
         recorder.close()
         raise CliError(f"headset link: {exc}") from None
     gateway = GatewayLink(args.gateway, args.gateway_command_port, args.gateway_state_port, keys=gateway_keys,
-                          tap=gateway_tap(recorder), clock_ns=timebase)
+                          tap=gateway_tap(recorder), clock_ns=timebase, realtime=args.realtime)
     out(f"headset link: stream {args.host}:{headset.stream_port}, requests {args.host}:{headset.request_port}; "
         f"gateway {args.gateway}:{args.gateway_command_port} (state :{args.gateway_state_port})")
     runner = Runner(session, db, headset, gateway, recorder=recorder, clock_ns=timebase)
@@ -308,6 +311,10 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_interrupt)
     code = 0
+    if args.realtime:  # this thread runs the session loop; the console thread and the recorder stay ordinary
+        from protocols.realtime import SERVER_LOOP_PRIORITY, request_realtime
+
+        out(request_realtime(SERVER_LOOP_PRIORITY, lock_memory=False, inherit=False, who="session loop").line())
     try:
         code = run_session(runner, operator, should_stop=lambda: stopping["flag"])
         if stopping["interrupts"]:

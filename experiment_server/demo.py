@@ -48,6 +48,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--study", type=Path, default=REPO_STUDY, help="study file (default: studies/paper.yaml)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the simulated participant and its answers")
     parser.add_argument("--live", action="store_true", help="also stream the recording to a rerun viewer")
+    parser.add_argument("--realtime", action="store_true",
+                        help="run the gateway and the server with --realtime (SCHED_FIFO where the system grants it)")
     parser.add_argument("--keep", action="store_true", help="keep an existing --out folder (default: start afresh)")
 
 
@@ -186,13 +188,15 @@ def run(args: argparse.Namespace) -> int:
 
     start("gateway", _comanip("gateway", "--sim", "--command-port", str(command_port), "--state-port", str(state_port),
                               "--goal-from", f"tcp://127.0.0.1:{stream_port}", "--seed", str(args.seed),
-                              "--speed", f"{speed:g}"))
+                              "--speed", f"{speed:g}", *(["--realtime"] if args.realtime else [])))
     serve_argv = ["serve", "--study", str(study), "--participant", participant, "--data", str(data), "--speed", f"{speed:g}",
                   "--script", str(script), "--headset-stream-port", str(stream_port),
                   "--headset-request-port", str(request_port), "--gateway-command-port", str(command_port),
                   "--gateway-state-port", str(state_port)]
     if args.live:
         serve_argv.append("--live")
+    if args.realtime:
+        serve_argv.append("--realtime")
     start("server", _comanip(*serve_argv))
     start("headset", _comanip("headset-sim", "--connect", f"127.0.0.1:{stream_port}", "--request-port",
                               str(request_port), "--seed", str(args.seed), "--until-ended", "--speed", f"{speed:g}"))

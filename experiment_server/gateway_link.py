@@ -42,6 +42,7 @@ from protocols.clock import ClockEstimate, ClockSample, best_estimate, clock_sam
 from protocols.codec import PROTOCOL_VERSION, Encoder, Inbox, Message, check_payload, encode_message
 from protocols.links import GATEWAY_COMMAND_PORT, GATEWAY_STATE_PORT, LOOPBACK
 from protocols.poses import planar
+from protocols.realtime import SERVER_LINK_PRIORITY, RealtimeResult, request_realtime
 from protocols.transport import (REQUEST_OPTIONS, STREAM_OPTIONS, CurveClientKeys, SocketMonitor, connect_url,
                                  make_socket)
 
@@ -180,8 +181,10 @@ class GatewayLink:
                  tap: Tap | None = None, context: zmq.Context | None = None,
                  state_timeout_ms: int = 500, ack_timeout_ms: int = 300, max_resends: int = 5,
                  clock_sync_interval_s: float = 10.0, clock_sync_burst: int = 8,
-                 loop_stall_s: float = SERVER_LOOP_STALL_S) -> None:
+                 loop_stall_s: float = SERVER_LOOP_STALL_S, realtime: bool = False) -> None:
         self.host, self.command_port, self.state_port = host, command_port, state_port
+        self._realtime = realtime  # `serve --realtime`: the I/O thread asks for SCHED_FIFO for itself
+        self.realtime_granted: RealtimeResult | None = None  # I/O thread: what it got, once asked
         self.client_id = client_id
         self._clock_ns = clock_ns
         wall_s = getattr(clock_ns, "wall_s", None)  # a Timebase: socket waits are wall time
@@ -335,6 +338,11 @@ class GatewayLink:
         self._thread.start()
 
     def _run(self) -> None:
+        if self._realtime:  # the heartbeats pre-empt ordinary programs; nothing this thread starts inherits it
+            granted = request_realtime(SERVER_LINK_PRIORITY, lock_memory=False, inherit=False,
+                                       who="gateway link heartbeats")
+            (log.info if granted.granted else log.warning)("%s", granted.line())
+            self.realtime_granted = granted
         try:
             while True:
                 now = self._clock_ns()

@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 
@@ -60,3 +61,22 @@ def test_a_refusal_is_a_note_not_an_exception():
     result = _in_thread(ask)["result"]
     assert not result.fifo and not result.granted
     assert "SCHED_FIFO" in result.notes[0] and "refused" in result.line()
+
+
+def test_serve_realtime_makes_the_heartbeat_thread_real_time_not_the_caller():
+    from experiment_server.gateway_link import GatewayLink
+
+    probe = request_realtime(1, lock_memory=False, inherit=False)  # may we at all? (undone below)
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    link = GatewayLink("127.0.0.1", 1, 2, realtime=True)  # nothing listens: the thread still runs
+    try:
+        link.poll()
+        while link.realtime_granted is None:  # the thread asks first thing; a hang guard is the test's timeout
+            time.sleep(0.001)
+        assert link.realtime_granted.fifo == probe.fifo
+        io = next(t for t in threading.enumerate() if t.name == "gateway-link-io")
+        policy = os.sched_getscheduler(io.native_id) & ~RESET
+        assert policy == (os.SCHED_FIFO if probe.fifo else os.SCHED_OTHER)
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    finally:
+        link.close()
