@@ -89,6 +89,17 @@ def heartbeat_gaps_ms(mcap: Path) -> tuple[float, float, int]:
     return round(gaps[max(0, -(-99 * len(gaps) // 100) - 1)], 1), round(gaps[-1], 1), sum(g > 200 for g in gaps)
 
 
+def granted(logs: Path) -> list[str]:
+    """The `realtime …` lines the gateway and the server wrote: what the kernel granted each."""
+    lines = []
+    for name in ("gateway.log", "server.stdout.log"):
+        path = logs / name
+        if path.exists():
+            lines += [line.split("realtime", 1)[1].strip() for line in path.read_text(encoding="utf-8").splitlines()
+                      if "realtime" in line and "SCHED_FIFO" in line]
+    return lines
+
+
 def measure(args: argparse.Namespace, out: Path) -> dict[str, object]:
     env = {**os.environ, "TELEMETRY_ENABLED": "false", "PYTHONUNBUFFERED": "1"}
     hogs = start_hogs(args.hogs)
@@ -96,7 +107,8 @@ def measure(args: argparse.Namespace, out: Path) -> dict[str, object]:
     finished = True
     try:
         demo = subprocess.Popen([sys.executable, "-m", "comanip", "demo", "--sets", str(args.sets), "--speed",
-                                 f"{args.speed:g}", "--seed", str(args.seed), "--out", str(out)],
+                                 f"{args.speed:g}", "--seed", str(args.seed), "--out", str(out),
+                                 *(["--realtime"] if args.realtime else [])],
                                 cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             demo.wait(timeout=args.timeout_s)
@@ -125,6 +137,7 @@ def measure(args: argparse.Namespace, out: Path) -> dict[str, object]:
     speed = float(args.speed)
     return {
         "finished": finished and demo.returncode == 0, "speed": speed, "sets": args.sets, "hogs": args.hogs,
+        "realtime": granted(out / "logs") if args.realtime else "not asked",
         "wall_s": round(wall_s, 1),
         "load_average_end": round(os.getloadavg()[0], 2),
         "turn_ms_p50": loop["turn_ms_p50"], "turn_ms_p99": loop["turn_ms_p99"], "turn_ms_max": loop["turn_ms_max"],
@@ -145,6 +158,8 @@ def main() -> int:
     ap.add_argument("--sets", type=int, default=2)
     ap.add_argument("--hogs", type=int, default=2, help="CPU-bound processes competing (default 2)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--realtime", action="store_true",
+                    help="run the gateway and the server with --realtime (SCHED_FIFO; the hogs stay ordinary)")
     ap.add_argument("--timeout-s", type=float, default=900.0,
                     help="stop the session (as Ctrl-C would) after this long and report what it did (default 900)")
     ap.add_argument("--out", type=Path, help="keep the demo's folder here (default: a temporary folder)")

@@ -315,6 +315,9 @@ def _serve(args: argparse.Namespace) -> int:
         from protocols.realtime import SERVER_LOOP_PRIORITY, request_realtime
 
         out(request_realtime(SERVER_LOOP_PRIORITY, lock_memory=False, inherit=False, who="session loop").line())
+        link_granted = gateway.start()
+        if link_granted is not None:
+            out(link_granted.line())
     try:
         code = run_session(runner, operator, should_stop=lambda: stopping["flag"])
         if stopping["interrupts"]:

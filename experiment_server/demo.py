@@ -83,9 +83,11 @@ def _comanip(*args: str) -> list[str]:
     return [sys.executable, "-m", "comanip", *args]
 
 
-def _pump(prefix: str, stream: IO[str], sink: list[str], show: bool) -> None:
+def _pump(prefix: str, stream: IO[str], sink: list[str], show: bool, keep: IO[str]) -> None:
     for line in stream:
         sink.append(line)
+        keep.write(line)
+        keep.flush()
         if show:
             print(f"  {prefix} {line.rstrip()}", flush=True)
 
@@ -182,9 +184,10 @@ def run(args: argparse.Namespace) -> int:
         p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=log, text=True, env=env)
         procs[name] = p
         captured[name] = []
-        t = threading.Thread(target=_pump, args=(name, p.stdout, captured[name], show), daemon=True)
+        console = open(logs / f"{name}.stdout.log", "w", encoding="utf-8")  # what its console printed
+        t = threading.Thread(target=_pump, args=(name, p.stdout, captured[name], show, console), daemon=True)
         t.start()
-        threads.append((t, log))
+        threads.append((t, log, console))
 
     start("gateway", _comanip("gateway", "--sim", "--command-port", str(command_port), "--state-port", str(state_port),
                               "--goal-from", f"tcp://127.0.0.1:{stream_port}", "--seed", str(args.seed),
@@ -221,9 +224,10 @@ def run(args: argparse.Namespace) -> int:
         _stop(procs["server"])
         _stop(procs["headset"])
         _stop(procs["gateway"], signal.SIGINT)
-        for t, log in threads:
+        for t, *files in threads:
             t.join(timeout=5)
-            log.close()
+            for f in files:
+                f.close()
     sessions = sorted(p for p in (data / "sessions").glob("*") if p.is_dir()) if (data / "sessions").is_dir() else []
     if code != 0 or not sessions:
         print(f"comanip demo: the session did not finish (exit {code}); logs in {logs}", file=sys.stderr)

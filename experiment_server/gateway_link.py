@@ -283,7 +283,7 @@ class GatewayLink:
             raise RuntimeError("GatewayLink is closed")
         self._last_turn_ns = self._clock_ns()
         if self._thread is None:
-            self._start()
+            self.start()
         if not self._outbox and timeout_ms > 0:
             self._arrived.wait(self._wall_s(timeout_ms / 1000))
         self._arrived.clear()
@@ -333,16 +333,20 @@ class GatewayLink:
 
     # -- the I/O thread -------------------------------------------------------------------------
 
-    def _start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name="gateway-link-io", daemon=True)
-        self._thread.start()
+    def start(self) -> RealtimeResult | None:
+        """Start the I/O thread (the first `poll` does it too); with `realtime`, what its request got."""
+        if self._thread is None:
+            asked = threading.Event()
+            self._thread = threading.Thread(target=self._run, args=(asked,), name="gateway-link-io", daemon=True)
+            self._thread.start()
+            asked.wait()
+        return self.realtime_granted
 
-    def _run(self) -> None:
+    def _run(self, asked: threading.Event) -> None:
         if self._realtime:  # the heartbeats pre-empt ordinary programs; nothing this thread starts inherits it
-            granted = request_realtime(SERVER_LINK_PRIORITY, lock_memory=False, inherit=False,
-                                       who="gateway link heartbeats")
-            (log.info if granted.granted else log.warning)("%s", granted.line())
-            self.realtime_granted = granted
+            self.realtime_granted = request_realtime(SERVER_LINK_PRIORITY, lock_memory=False, inherit=False,
+                                                     who="gateway link heartbeats")
+        asked.set()
         try:
             while True:
                 now = self._clock_ns()

@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 
@@ -70,10 +69,9 @@ def test_serve_realtime_makes_the_heartbeat_thread_real_time_not_the_caller():
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     link = GatewayLink("127.0.0.1", 1, 2, realtime=True)  # nothing listens: the thread still runs
     try:
-        link.poll()
-        while link.realtime_granted is None:  # the thread asks first thing; a hang guard is the test's timeout
-            time.sleep(0.001)
-        assert link.realtime_granted.fifo == probe.fifo
+        granted = link.start()  # returns once the I/O thread has asked
+        assert granted is not None and granted.fifo == probe.fifo and link.start() is granted
+        assert "gateway link heartbeats: SCHED_FIFO" in granted.line()
         io = next(t for t in threading.enumerate() if t.name == "gateway-link-io")
         policy = os.sched_getscheduler(io.native_id) & ~RESET
         assert policy == (os.SCHED_FIFO if probe.fifo else os.SCHED_OTHER)
