@@ -12,6 +12,7 @@ import argparse
 import importlib
 import os
 import sys
+from typing import NoReturn
 
 # name -> (module, one-line help). Keep sorted by the order a lab meets them.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -44,6 +45,14 @@ def _top_help() -> str:
     return "\n".join(lines)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad option is one line on stderr and exit status 2 (no usage dump, never a
+    traceback): what an operator reads at a console, and what a script can grep."""
+
+    def error(self, message: str) -> "NoReturn":  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     _disable_analytics()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -60,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"comanip: unknown command {name!r}\n\n{_top_help()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
-    parser = argparse.ArgumentParser(prog=f"comanip {name}", description=COMMANDS[name][1])
+    parser = _Parser(prog=f"comanip {name}", description=COMMANDS[name][1])
     module.configure(parser)
     args = parser.parse_args(argv[1:])
     try:

@@ -26,6 +26,7 @@ from experiment_server.participants import (ParticipantError, check_participant_
 from experiment_server.sessions import (OpenSession, SessionError, SessionLock, create_session, open_db,
                                         open_session, outputs_holding, record_output, utc_now)
 from experiment_server.study import StudyError, load_study
+from protocols.links import bind_host_option, host_option, port_option
 
 COMMAND_NAMES = ("serve", "session", "participant", "export")
 DEFAULT_DATA = Path("data")
@@ -100,13 +101,18 @@ def _serve_options(p: argparse.ArgumentParser, *, session_positional: bool) -> N
     p.add_argument("--realtime", action="store_true",
                    help="ask for SCHED_FIFO for the session loop and the gateway link's heartbeat thread (below "
                         "the gateway's own loop), so other programs on a busy PC cannot delay them; says what it got")
-    p.add_argument("--host", default="127.0.0.1", help="where the headset link binds (default 127.0.0.1)")
-    p.add_argument("--headset-stream-port", type=int, default=5560)
-    p.add_argument("--headset-request-port", type=int, default=5561)
+    p.add_argument("--host", default="127.0.0.1", type=bind_host_option(),
+                   help="where the headset link binds: an address, a host name, an interface name or * "
+                        "(default 127.0.0.1; off loopback needs --keys-dir)")
+    p.add_argument("--headset-stream-port", type=port_option(allow_zero=True), default=5560,
+                   help="0 = a free one (default 5560)")
+    p.add_argument("--headset-request-port", type=port_option(allow_zero=True), default=5561,
+                   help="0 = a free one (default 5561)")
     p.add_argument("--keys-dir", type=Path, help="CURVE keys for the headset link (needed off loopback)")
-    p.add_argument("--gateway", default="127.0.0.1", help="the gateway's host (default 127.0.0.1)")
-    p.add_argument("--gateway-command-port", type=int, default=5571)
-    p.add_argument("--gateway-state-port", type=int, default=5570)
+    p.add_argument("--gateway", default="127.0.0.1", type=host_option(),
+                   help="the gateway's host alone, e.g. 192.168.1.20 or robot-pc (default 127.0.0.1)")
+    p.add_argument("--gateway-command-port", type=port_option(), default=5571)
+    p.add_argument("--gateway-state-port", type=port_option(), default=5570)
     p.add_argument("--gateway-keys", nargs=2, type=Path, metavar=("SECRET_FILE", "GATEWAY_PUBLIC_FILE"),
                    help="CURVE keys for the gateway link (needed off loopback)")
     p.add_argument("--no-record", action="store_true", help="do not write the MCAP/rerun recording")

@@ -269,6 +269,11 @@ class GatewayLink:
         return GatewayHealth(self.welcomed, fresh, p.get("supervisor"), p.get("condition"),
                              tuple(p.get("stop_reasons", ())), tuple(p.get("faults", ())), age)
 
+    def rejections(self) -> dict[str, dict[str, dict[str, int]]]:
+        """What this side refused, {link: {peer: {reason: count}}}. Read it after `close` (the I/O thread
+        writes the counts while the link runs)."""
+        return {inbox.link: inbox.rejections() for inbox in (self._inbox, self._state_inbox) if inbox.rejected}
+
     def latest_cmo(self) -> tuple[float, float, float] | None:
         """(x, y, yaw) of the latest CMO pose, world frame."""
         return None if self.latest is None else planar(self.latest.payload["cmo_pose"])
@@ -423,6 +428,7 @@ class GatewayLink:
                 break
             t = self._clock_ns()
             if len(frames) != 2:
+                self._state_inbox.reject("malformed", f"expected [topic, json], got {len(frames)} frames", "gateway")
                 continue
             msg = self._state_inbox.accept(frames[1], "gateway")
             if msg is None:

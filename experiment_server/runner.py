@@ -91,6 +91,8 @@ class Recorder(Protocol):
     def on_session_end(self, status: str) -> None: ...
     def on_loop_health(self, summary: Mapping[str, Any]) -> None:
         """The session loop's turn times (`LoopHealth.summary`), when the runner closes."""
+    def on_link_rejections(self, counts: Mapping[str, Any]) -> None:
+        """Frames the links refused, {link: {peer: {reason: count}}} (`Runner.link_rejections`), at close."""
     def on_turn_end(self) -> None:
         """The loop finished a turn: hand over what this turn produced (a recorder may batch per turn)."""
     def close(self) -> None: ...
@@ -125,6 +127,9 @@ class NullRecorder:
         pass
 
     def on_loop_health(self, summary: Mapping[str, Any]) -> None:
+        pass
+
+    def on_link_rejections(self, counts: Mapping[str, Any]) -> None:
         pass
 
     def on_turn_end(self) -> None:
@@ -270,18 +275,42 @@ class Runner:
         return step
 
     def close(self) -> None:
-        """Say goodbye to the gateway and close the links (the loop is over), then write the session's
-        tables and close the recorder with the loop's health."""
+        """Say goodbye to the gateway and close the links (the loop is over), journal what the links
+        refused, then write the session's tables and close the recorder with the loop's health."""
+        rejections: dict[str, Any] = {}
         try:
             self.gateway.close("experiment server stopped")
             self.headset.close()
+            rejections = self.link_rejections()
+            if rejections:
+                # Journaled (study.db and the recording's session_event) as well as in manifest.json.
+                try:
+                    self._apply(Step(True, "", self.engine.state, records=(
+                        EventRecord("link_rejections", self.engine.state, rejections),)))
+                except Exception as exc:  # noqa: BLE001 - e.g. the participant was withdrawn meanwhile
+                    log.warning("link rejections not journaled (%s): %s", exc, rejections)
             export_tables(self.db, self.session.folder / "tables", [self.session.session_id])
         finally:
             try:
                 self.recorder.on_loop_health(self.loop.summary())
+                self.recorder.on_link_rejections(rejections)
             except Exception as exc:  # noqa: BLE001 - a recording fault must never stop a session
                 log.warning("recorder failed on the loop health: %s", exc)
             self.recorder.close()
+
+    def link_rejections(self) -> dict[str, Any]:
+        """Frames this server refused during the session, {link: {peer: {reason: count}}}, plus the
+        CURVE handshakes refused on the headset link; {} when nothing was refused."""
+        stats = self.headset.stats()
+        out: dict[str, Any] = {}
+        if stats.rejected_by_peer:
+            out["headset.requests"] = stats.rejected_by_peer
+        if stats.curve_refused:
+            out["headset.curve_refused"] = stats.curve_refused
+        rejections = getattr(self.gateway, "rejections", None)
+        if callable(rejections):
+            out.update(rejections())
+        return out
 
     # -- the loop ----------------------------------------------------------------------------
 

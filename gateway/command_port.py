@@ -43,6 +43,7 @@ from protocols.transport import (
     bind,
     curve_required,
     frame_fd,
+    frame_peer,
     make_socket,
     send_routed,
     start_authenticator,
@@ -184,8 +185,8 @@ class CommandPort:
                 return handled
             handled += 1
             if len(frames) != 2:
-                self._inbox.reject("malformed", f"dropped a {len(frames)}-frame message (expected [identity, json])",
-                                   peer=frames[0].bytes.hex())
+                self._inbox.reject("malformed", f"connection {frames[0].bytes.hex()}: dropped a {len(frames)}-frame "
+                                   "message (expected [identity, json])", peer=frame_peer(frames[-1]))
                 continue
             self._handle(frames[0].bytes, frames[1])
 
@@ -197,7 +198,7 @@ class CommandPort:
         return self._clock()
 
     def _handle(self, identity: bytes, frame: zmq.Frame) -> None:
-        msg = self._inbox.accept(frame.bytes, peer=identity.hex())
+        msg = self._inbox.accept(frame.bytes, peer=frame_peer(frame), detail=f"connection {identity.hex()}")
         if msg is None:
             return
         now = self._now()
@@ -313,6 +314,10 @@ class CommandPort:
     @property
     def rejected(self) -> dict[str, int]:
         return dict(self._inbox.rejected)
+
+    def rejections(self) -> dict[str, dict[str, int]]:
+        """Rejected frames per peer (address) and reason."""
+        return self._inbox.rejections()
 
     def close(self) -> None:
         inbox = getattr(self, "_inbox", None)

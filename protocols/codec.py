@@ -2,10 +2,13 @@
 
 Bytes in, messages out, no sockets (the h11 shape): links call `Encoder.encode`
 before sending and `Inbox.accept` on what they receive. A bad frame from a peer is
-never a crash and never silently accepted: `Inbox` counts it by reason, logs a line saying
-what was wrong and from whom, and returns None. The log is rate-limited per link and reason
+never a crash and never silently accepted: `Inbox` counts it per peer and reason, logs a line
+saying what was wrong and from whom, and returns None. The log is rate-limited per peer and reason
 (`RejectionLog`): the first rejection at once, then at most one summary line per 10 s with the
-count since, so a peer sending garbage in a loop cannot fill the disk; the counts stay exact.
+count since, so a peer sending garbage in a loop cannot fill the disk; the counts stay exact. A peer
+is its network address (plus the client_id or key name once known), not its ZeroMQ connection: a
+fuzzer that reconnects for every frame is still one peer. At most `MAX_PEERS` peers are told apart;
+the rest are counted together as `OTHER_PEERS`, so neither the counts nor the log grow with them.
 """
 
 from __future__ import annotations
@@ -175,11 +178,14 @@ def encode_message(msg: Message) -> bytes:
 
 
 REJECTION_LOG_INTERVAL_S = 10.0
-"""After the first logged rejection of a reason, at most one summary line per this many seconds."""
+"""After the first logged rejection of a peer and reason, at most one summary line per this many seconds."""
+MAX_PEERS = 64
+"""Peers told apart in the counts and the log of one link; later ones are counted as OTHER_PEERS."""
+OTHER_PEERS = "(other peers)"
 
 
 class RejectionLog:
-    """Rate-limited warnings, one stream per key (a link's reason): the first line at once, then
+    """Rate-limited warnings, one stream per key (a link's peer and reason): the first line at once, then
     at most one line per `interval_s` saying how many were not logged since. Why: every rejected
     frame is counted, but a line per frame lets any peer that can reach a socket flood the log."""
 
@@ -220,25 +226,32 @@ class RejectionLog:
 
 
 class Inbox:
-    """Receive side of one link: decode, count rejections by reason, log them rate-limited."""
+    """Receive side of one link: decode, count rejections per peer and reason, log them rate-limited."""
 
     def __init__(self, link: str, *, max_bytes: int = MAX_MESSAGE_BYTES,
                  versions: tuple[int, ...] = SUPPORTED_VERSIONS,
                  expected: frozenset[str] | None = None,
                  logger: logging.Logger = log,
                  log_interval_s: float = REJECTION_LOG_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 max_peers: int = MAX_PEERS) -> None:
         self.link = link
         self.max_bytes = max_bytes
         self.versions = versions
         self.expected = expected
+        self.max_peers = max_peers
         self.rejected: Counter[str] = Counter()
+        """Rejections per reason, all peers together."""
+        self.rejected_by_peer: dict[str, Counter[str]] = {}
+        """Rejections per peer (at most `max_peers`, then OTHER_PEERS) and reason."""
         self.accepted = 0
         self.last_error: ProtocolError | None = None
         """Why the latest rejected frame was rejected (a link may answer some, e.g. a hello of another version)."""
         self.rejection_log = RejectionLog(logger, interval_s=log_interval_s, clock=clock)
 
-    def accept(self, data: bytes, peer: str = "?") -> Message | None:
+    def accept(self, data: bytes, peer: str = "?", detail: str = "") -> Message | None:
+        """The message in `data`, or None (counted and logged) if it breaks the protocol. `peer` is who
+        sent it as counted (an address, or a name once known); `detail` adds to the log line only."""
         self.last_error = None
         try:
             msg = decode(data, max_bytes=self.max_bytes, versions=self.versions)
@@ -246,7 +259,7 @@ class Inbox:
                 raise UnexpectedType(f"type {msg.type!r} is not expected on link {self.link}")
         except ProtocolError as exc:
             self.last_error = exc
-            self.reject(exc.reason, str(exc), peer)
+            self.reject(exc.reason, f"{detail}: {exc}" if detail else str(exc), peer)
             return None
         self.accepted += 1
         return msg
@@ -254,12 +267,24 @@ class Inbox:
     def reject(self, reason: str, detail: str, peer: str = "?") -> None:
         """Count and (rate-limited) log a frame refused, also one refused before decoding (wrong frame count)."""
         self.rejected[reason] += 1
-        self.rejection_log.warn(f"{self.link} {reason}", "%s: rejected message from %s (%s): %s",
+        counts = self.rejected_by_peer.get(peer)
+        if counts is None:
+            if len(self.rejected_by_peer) >= self.max_peers and peer != OTHER_PEERS:
+                peer = OTHER_PEERS
+                counts = self.rejected_by_peer.get(peer)
+            if counts is None:
+                counts = self.rejected_by_peer[peer] = Counter()
+        counts[reason] += 1
+        self.rejection_log.warn(f"{self.link} {peer} {reason}", "%s: rejected message from %s (%s): %s",
                                 self.link, peer, reason, detail[:200])
 
     def flush_log(self) -> None:
         """Log the rejections not yet logged (call when the link closes)."""
         self.rejection_log.flush()
+
+    def rejections(self) -> dict[str, dict[str, int]]:
+        """{peer: {reason: count}}, sorted: what a session's records keep of this link's rejections."""
+        return {peer: dict(sorted(counts.items())) for peer, counts in sorted(self.rejected_by_peer.items())}
 
     @property
     def rejected_total(self) -> int:

@@ -7,6 +7,9 @@ fresh install never listens on the network; binding elsewhere turns CURVE on.
 from __future__ import annotations
 
 import ipaddress
+import re
+import socket
+from collections.abc import Callable
 from dataclasses import dataclass
 
 HEADSET_STREAM_PORT = 5560     # server XPUB -> headset SUB: goal, CMO, prompts, state
@@ -33,16 +36,114 @@ class Endpoint:
         return is_loopback_host(self.host)
 
 
-def parse_endpoint(text: str, default_port: int) -> Endpoint:
-    """'host', 'host:port' or 'tcp://host:port' -> Endpoint."""
-    t = text.removeprefix("tcp://")
-    host, _, port = t.rpartition(":") if ":" in t else (t, "", "")
-    if not host:
-        host, port = t, ""
+ENDPOINT_FORMS = "host, host:port, tcp://host:port ([v6-address] in brackets when a port follows)"
+_NAME = re.compile(r"[A-Za-z0-9_](?:[A-Za-z0-9_.-]{0,252})")  # a DNS name or a network interface name
+
+
+class EndpointError(ValueError):
+    """An address or endpoint option that is not one of ENDPOINT_FORMS; the message is one line."""
+
+
+def check_port(text: str | int, *, allow_zero: bool = False) -> int:
+    """A TCP port 1..65535 (or 0, "a free one", where a socket binds), or EndpointError."""
+    t = str(text).strip()
+    lo = 0 if allow_zero else 1
+    if not t.isdigit() or not lo <= int(t) <= 65535:
+        raise EndpointError(f"bad port {str(text)!r}: expected a number {lo}..65535")
+    return int(t)
+
+
+def check_host(text: str, *, bind: bool = False) -> str:
+    """A host as written (IPv4, [IPv6] or IPv6, a name, an interface name; `*` only to bind), or
+    EndpointError. Dotted digits must be an address (999.1.1.1 is refused, not looked up as a name)."""
+    t = text.strip()
+    if "://" in t:
+        raise EndpointError(f"bad host {text!r}: give the address alone, not a URL (its port has its own option)")
+    inner = t[1:-1] if t.startswith("[") and t.endswith("]") else t
+    if t == "*" and bind:
+        return t
+    if ":" in inner:
+        try:
+            ipaddress.IPv6Address(inner.split("%", 1)[0])
+        except ValueError:
+            raise EndpointError(f"bad host {text!r}: not an IPv6 address") from None
+        return t
+    if inner is not t:
+        raise EndpointError(f"bad host {text!r}: brackets are for IPv6 addresses")
+    if inner and all(c.isdigit() or c == "." for c in inner):
+        try:
+            socket.inet_aton(inner)
+        except OSError:
+            raise EndpointError(f"bad host {text!r}: not an IPv4 address") from None
+        return t
+    if not _NAME.fullmatch(inner):
+        raise EndpointError(f"bad host {text!r}: expected an address, a host name or an interface name"
+                            + (" (or * for every interface)" if bind else ""))
+    return t
+
+
+def parse_endpoint(text: str, default_port: int, *, bind: bool = False) -> Endpoint:
+    """One of ENDPOINT_FORMS -> Endpoint, or EndpointError saying what is wrong in one line."""
+    t = text.strip()
+    scheme, sep, rest = t.partition("://")
+    if sep:
+        if scheme != "tcp":
+            raise EndpointError(f"bad endpoint {text!r}: only tcp:// endpoints (forms: {ENDPOINT_FORMS})")
+        t = rest
+    if t.startswith("[") and "]" in t:
+        host, _, tail = t.partition("]")
+        host += "]"
+        if tail and not tail.startswith(":"):
+            raise EndpointError(f"bad endpoint {text!r}: expected [v6-address]:port")
+        port = tail[1:] if tail else None
+    elif t.count(":") == 1:
+        host, port = t.split(":")
+    else:
+        host, port = t, None  # no port, or an IPv6 address without one
+    if sep and port is None:
+        raise EndpointError(f"bad endpoint {text!r}: a tcp:// endpoint needs its port (tcp://host:port)")
     try:
-        return Endpoint(host or LOOPBACK, int(port) if port else default_port)
-    except ValueError:
-        raise ValueError(f"bad endpoint {text!r}: expected host[:port]") from None
+        return Endpoint(check_host(host or "", bind=bind),
+                        default_port if port is None else check_port(port, allow_zero=bind))
+    except EndpointError as exc:
+        raise EndpointError(f"bad endpoint {text!r}: {exc} (forms: {ENDPOINT_FORMS})") from None
+
+
+def _option_type(convert: Callable[[str], object]) -> Callable[[str], object]:
+    """An argparse `type`: EndpointError -> ArgumentTypeError, so the CLI prints one line and exits 2."""
+    import argparse
+
+    def parse(text: str) -> object:
+        try:
+            return convert(text)
+        except EndpointError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    parse.__name__ = getattr(convert, "__name__", "value")
+    return parse
+
+
+def bind_host_option() -> Callable[[str], object]:
+    """argparse type of an option naming where to bind (address, name, interface or *)."""
+    return _option_type(lambda t: check_host(t, bind=True))
+
+
+def host_option() -> Callable[[str], object]:
+    """argparse type of an option naming a host to connect to."""
+    def host(t: str) -> str:
+        if t.strip().count(":") == 1 or t.strip().startswith("tcp://"):
+            raise EndpointError(f"bad host {t!r}: give the host alone (its port has its own option)")
+        return check_host(t)
+    return _option_type(host)
+
+
+def port_option(*, allow_zero: bool = False) -> Callable[[str], object]:
+    """argparse type of a port option (0 = a free one, where a socket binds)."""
+    return _option_type(lambda t: check_port(t, allow_zero=allow_zero))
+
+
+def connect_url_option(default_port: int) -> Callable[[str], object]:
+    """argparse type of an endpoint to connect to, given in any of ENDPOINT_FORMS: the tcp:// URL."""
+    return _option_type(lambda t: parse_endpoint(t, default_port).connect_url())
 
 
 def bound_address(host: str) -> str | None:

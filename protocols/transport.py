@@ -210,6 +210,23 @@ def send_routed(sock: zmq.Socket, identity: bytes, frames: list[bytes]) -> str |
     return None
 
 
+def frame_peer(frame: zmq.Frame, name: str | None = None) -> str:
+    """Who sent `frame`, as rejections are counted: its network address (libzmq's Peer-Address), with
+    `name` (a client_id once welcomed) or else the CURVE key's allow-list name in front. Not the ZeroMQ
+    connection: a peer that reconnects for every frame must stay one peer in the counts and the log."""
+    try:
+        address = frame.get("Peer-Address") or "?"
+    except (zmq.ZMQError, AttributeError, TypeError, ValueError):
+        address = "?"
+    if name is None:
+        try:
+            key = frame.get("User-Id")
+        except (zmq.ZMQError, AttributeError, TypeError, ValueError):
+            key = None
+        name = f"key {key}" if key else None
+    return f"{name}@{address}" if name else str(address)
+
+
 def frame_fd(frame: zmq.Frame) -> int | None:
     """The file descriptor of the connection `frame` arrived on (None if libzmq will not say)."""
     try:

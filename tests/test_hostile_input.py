@@ -88,26 +88,40 @@ def test_non_finite_frames_on_the_real_request_socket_are_counted_and_a_headset_
 
 # ---------------------------------------------------------------------------- no log floods
 
-def test_rejection_log_says_the_first_then_one_summary_per_interval_with_the_count_since(caplog):
+def test_rejection_log_says_the_first_then_one_summary_per_peer_and_reason_per_interval(caplog):
     now = [100.0]
     inbox = Inbox("headset.requests", clock=lambda: now[0], log_interval_s=10.0)
     caplog.set_level(logging.WARNING, logger="comanip.protocols")
     for _ in range(500):
         inbox.accept(b"garbage", "peer-a")
-    inbox.accept(envelope('{"ping_id":1,"t1_ns":5}', stamp="1e400"), "peer-b")
-    assert [r.getMessage().split(": rejected")[0] for r in caplog.records] == ["headset.requests"] * 2
+    inbox.accept(envelope('{"ping_id":1,"t1_ns":5}', stamp="1e400"), "peer-a")  # another reason: its own first line
+    inbox.accept(b"garbage", "peer-b")  # another peer: its own first line
+    assert [r.getMessage().split(" (")[0] for r in caplog.records] == [
+        "headset.requests: rejected message from peer-a", "headset.requests: rejected message from peer-a",
+        "headset.requests: rejected message from peer-b"]
     now[0] += 9.9
     inbox.accept(b"garbage", "peer-a")
-    assert len(caplog.records) == 2
+    assert len(caplog.records) == 3
     now[0] += 0.1
-    inbox.accept(b"garbage", "peer-c")
+    inbox.accept(b"garbage", "peer-a")
     summary = caplog.records[-1].getMessage()
-    assert len(caplog.records) == 3 and "peer-c" in summary and "[500 more headset.requests malformed" in summary
+    assert len(caplog.records) == 4 and "[500 more headset.requests peer-a malformed" in summary
     for _ in range(7):
         inbox.accept(b"garbage", "peer-a")
     inbox.flush_log()
-    assert "headset.requests malformed: 7 more not logged" in caplog.records[-1].getMessage()
-    assert dict(inbox.rejected) == {"malformed": 509, "non_finite": 1} and inbox.rejection_log.lines == 4
+    assert "headset.requests peer-a malformed: 7 more not logged" in caplog.records[-1].getMessage()
+    assert dict(inbox.rejected) == {"malformed": 510, "non_finite": 1} and inbox.rejection_log.lines == 5
+    assert inbox.rejections() == {"peer-a": {"malformed": 509, "non_finite": 1}, "peer-b": {"malformed": 1}}
+
+
+def test_peers_beyond_the_limit_are_counted_together_so_neither_counts_nor_log_grow_with_them(caplog):
+    from protocols.codec import OTHER_PEERS
+    caplog.set_level(logging.WARNING, logger="comanip.protocols")
+    inbox = Inbox("gateway.commands", max_peers=4, clock=lambda: 0.0)
+    for i in range(1000):
+        inbox.accept(b"garbage", f"10.0.0.{i % 250}")
+    assert len(inbox.rejections()) == 5 and inbox.rejections()[OTHER_PEERS] == {"malformed": 1000 - 4 * 4}
+    assert inbox.rejected_total == 1000 and inbox.rejection_log.lines == len(caplog.records) == 5
 
 
 def hostile_frames(n: int) -> list[list[bytes]]:
@@ -292,3 +306,66 @@ def test_a_name_that_looks_like_loopback_is_judged_on_the_address_libzmq_picks()
     from protocols.links import bound_address, is_loopback_host
     assert bound_address("127.9") == "127.0.0.9" and is_loopback_host("127.9")
     assert not is_loopback_host("127.evil.invalid")
+
+
+# ---------------------------------------------------------------------------- address options: one line, exit 2
+
+BAD_ADDRESS_OPTIONS = [
+    ("gateway", "--sim", "--goal-from", "127.0.0.1:6560x"),
+    ("gateway", "--sim", "--goal-from", "tcp://:6560"),
+    ("gateway", "--sim", "--goal-from", "udp://127.0.0.1:6560"),
+    ("gateway", "--sim", "--goal-from", "tcp://127.0.0.1"),
+    ("gateway", "--sim", "--bind", "999.1.1.1"),
+    ("gateway", "--sim", "--bind", "tcp://127.0.0.1:5571"),
+    ("gateway", "--sim", "--command-port", "70000"),
+    ("gateway", "--sim", "--state-port", "-1"),
+    ("headset-sim", "--connect", "127.0.0.1:99999"),
+    ("headset-sim", "--connect", "tcp://127.0.0.1:abc"),
+    ("headset-sim", "--connect", "a b"),
+    ("headset-sim", "--connect", "[nope]:5560"),
+    ("headset-sim", "--request-port", "0"),
+    ("serve", "--host", "a;b"),
+    ("serve", "--host", "1.2.3.999"),
+    ("serve", "--headset-stream-port", "65536"),
+    ("serve", "--headset-request-port", "x"),
+    ("serve", "--gateway", "10.0.0.1:5571"),
+    ("serve", "--gateway", "tcp://10.0.0.1:5571"),
+    ("serve", "--gateway-command-port", "0"),
+    ("serve", "--gateway-state-port", "99999"),
+    ("session", "resume", "--host", "::zz"),
+    ("session", "resume", "--gateway", "[::1]:5571"),
+]
+
+
+@pytest.mark.parametrize("argv", BAD_ADDRESS_OPTIONS, ids=" ".join)
+def test_every_bad_address_option_is_one_line_and_exit_2_without_a_traceback(argv):
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "comanip", *argv], capture_output=True, text=True, timeout=120,
+                         env={**__import__("os").environ, "TELEMETRY_ENABLED": "false"})
+    assert out.returncode == 2, out
+    assert "Traceback" not in out.stderr and out.stdout == ""
+    assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert argv[-1] in out.stderr  # it names what was wrong
+
+
+@pytest.mark.parametrize("text, host, port", [
+    ("127.0.0.1", "127.0.0.1", 5560), ("127.0.0.1:6560", "127.0.0.1", 6560), ("tcp://127.0.0.1:6560", "127.0.0.1", 6560),
+    ("robot-pc", "robot-pc", 5560), ("robot-pc.lab.example:7000", "robot-pc.lab.example", 7000),
+    ("[::1]:5560", "[::1]", 5560), ("tcp://[::1]:6000", "[::1]", 6000), ("::1", "::1", 5560), ("lo", "lo", 5560),
+])
+def test_the_endpoint_forms_the_docs_show_are_accepted(text, host, port):
+    from protocols.links import parse_endpoint
+    assert parse_endpoint(text, 5560) == parse_endpoint(text, 5560, bind=True)
+    ep = parse_endpoint(text, 5560)
+    assert (ep.host, ep.port) == (host, port)
+
+
+def test_goal_from_without_tcp_scheme_is_the_same_endpoint():
+    """The issue's `--goal-from 127.0.0.1:6560` (no tcp://) now means tcp://127.0.0.1:6560, not a traceback."""
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "comanip", "gateway", "--sim", "--command-port", "0", "--state-port", "0",
+                          "--goal-from", "127.0.0.1:6560", "--duration", "0.3"], capture_output=True, text=True,
+                         timeout=120, env={**__import__("os").environ, "TELEMETRY_ENABLED": "false"})
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out

@@ -45,7 +45,7 @@ import zmq
 
 from protocols.codec import PROTOCOL_VERSION, Encoder, Inbox, Message, encode_message
 from protocols.headset_rules import ALIGNMENT_NEEDED, HELLO_RETRY_MS, NOT_WELCOMED, SERVER_SILENT_MS
-from protocols.links import HEADSET_REQUEST_PORT, HEADSET_STREAM_PORT, parse_endpoint
+from protocols.links import HEADSET_REQUEST_PORT, HEADSET_STREAM_PORT, parse_endpoint, port_option
 from protocols.poses import yaw_quaternion
 from protocols.timebase import Timebase, wall_seconds
 from protocols.transport import (REQUEST_OPTIONS, STREAM_OPTIONS, CurveClientKeys, connect_url,
@@ -667,8 +667,9 @@ class HeadsetSim:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", default="127.0.0.1", metavar="ENDPOINT",
-                        help="server host[:stream_port] (default 127.0.0.1:%d)" % HEADSET_STREAM_PORT)
-    parser.add_argument("--request-port", type=int, default=None,
+                        help="the server: host, host:stream_port or tcp://host:stream_port (default 127.0.0.1:%d)"
+                             % HEADSET_STREAM_PORT)
+    parser.add_argument("--request-port", type=port_option(), default=None,
                         help="request port (default: stream port + 1)")
     parser.add_argument("--client-id", default="headset-sim", help="device name sent in hello (never a person's)")
     parser.add_argument("--keys", type=Path, default=None, metavar="DIR",
@@ -706,6 +707,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"comanip headset-sim: --connect: {exc}", file=sys.stderr)
         return 2
     request_port = args.request_port if args.request_port is not None else ep.port + 1
+    if request_port > 65535:
+        print("comanip headset-sim: --connect: the stream port is 65535, so give --request-port", file=sys.stderr)
+        return 2
     if args.rejoin_after is not None and args.drop_after is None:
         print("comanip headset-sim: --rejoin-after needs --drop-after", file=sys.stderr)
         return 2

@@ -39,7 +39,7 @@ from protocols.codec import (SUPPORTED_VERSIONS, Encoder, Inbox, Message, Versio
 from protocols.headset_rules import ALIGNMENT_NEEDED, NOT_WELCOMED
 from protocols.schema import message_types
 from protocols.timebase import wall_seconds
-from protocols.transport import (AllowListAuthenticator, SocketMonitor, bind, frame_fd, make_socket,
+from protocols.transport import (AllowListAuthenticator, SocketMonitor, bind, frame_fd, frame_peer, make_socket,
                                  send_routed, start_authenticator)
 from unity_bridge.config import HeadsetLinkConfig
 
@@ -147,6 +147,8 @@ class LinkStats:
     send_failures: dict[str, int]
     pings_lost: int
     clients: tuple[ClientInfo, ...]
+    rejected_by_peer: dict[str, dict[str, int]] = field(default_factory=dict)
+    """{peer: {reason: count}}: what the session's manifest keeps (`link_rejections`)."""
 
     @property
     def rejected_total(self) -> int:
@@ -315,7 +317,7 @@ class HeadsetLink:
             accepted=self._inbox.accepted, rejected=dict(self._inbox.rejected),
             curve_refused=self._auth.refused if self._auth else 0, published=self._published,
             lvc_replays=self._lvc_replays, send_failures=dict(self._send_failures),
-            pings_lost=self._pings_lost, clients=self.clients())
+            pings_lost=self._pings_lost, clients=self.clients(), rejected_by_peer=self._inbox.rejections())
 
     def sync_clock(self, client_id: str) -> None:
         """Start a clock-sync burst now (one also runs after welcome and every interval)."""
@@ -408,10 +410,11 @@ class HeadsetLink:
         identity = frames[0].bytes
         client = self._by_identity.get(identity)
         peer = client.client_id if client else f"connection {identity.hex()}"
+        counted_as = frame_peer(frames[-1], client.client_id if client else None)  # per address, not connection
         if len(frames) != 2:
-            self._inbox.reject("malformed", f"expected one frame, got {len(frames) - 1}", peer)
+            self._inbox.reject("malformed", f"{peer}: expected one frame, got {len(frames) - 1}", counted_as)
             return
-        msg = self._inbox.accept(frames[1].bytes, peer)
+        msg = self._inbox.accept(frames[1].bytes, counted_as, detail=peer)
         if msg is None:
             if isinstance(self._inbox.last_error, VersionMismatch):
                 self._refuse_foreign_hello(identity, frames[1].bytes, events)
@@ -493,7 +496,7 @@ class HeadsetLink:
         reason = (f"key_mismatch: this connection's CURVE key is allowed as {key_name!r}, "
                   f"not as {cid!r} (the allow-list file name is the client_id)")
         self._send_identity(identity, None, "welcome", self._welcome(False, None, reason[:256]))
-        self._inbox.reject("key_mismatch", f"hello refused: {reason}", cid)  # counted in stats().rejected
+        self._inbox.reject("key_mismatch", f"hello from {cid!r} refused: {reason}", frame_peer(frame))
         events.append(HeadsetRefused(cid, reason))
         return False
 

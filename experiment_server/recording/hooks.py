@@ -168,6 +168,9 @@ class FolderRecorder(NullRecorder):
     def on_loop_health(self, summary: Mapping[str, Any]) -> None:
         self._control(encode_control("manifest", fields={"server_loop": dict(summary)}))
 
+    def on_link_rejections(self, counts: Mapping[str, Any]) -> None:
+        self._control(encode_control("manifest", fields={"link_rejections": dict(counts)}))
+
     @property
     def recorder_alive(self) -> bool:
         """False once the recorder process has ended (its report pipe closed)."""
