@@ -460,6 +460,7 @@ class Engine:
         self._last_cmo: tuple[float, float, float] | None = None
         self._gateway: GatewaySeen | None = None  # the latest fresh gateway state (live, not in the snapshot)
         self._gateway_tick: int | None = None
+        self._held_target: str | None = None  # the target whose condition the gateway was last seen holding
 
     # -- read side ------------------------------------------------------------------------
 
@@ -560,9 +561,15 @@ class Engine:
         if gateway is not None:
             before, self._gateway_tick = self._gateway_tick, gateway.tick
             self._gateway = gateway
-            if before is not None and gateway.tick < before:
-                # Its tick counter went back: a new gateway process, which knows no condition.
-                steps.append(self.handle(Event("gateway_reset", {"tick": gateway.tick, "before": before}), now_ns))
+            lost = self._condition_lost(gateway)
+            if (before is not None and gateway.tick < before) or lost:
+                # Its tick counter went back, or it no longer reports the condition it held: a new
+                # gateway process, which knows no condition (one that lived too briefly for its
+                # ticks to be seen still shows as the condition lost).
+                args: dict[str, Any] = {"tick": gateway.tick, "before": before}
+                if lost:
+                    args["condition_lost"] = lost
+                steps.append(self.handle(Event("gateway_reset", args), now_ns))
         else:
             self._gateway = None
         due = self._change_due(now_ns)
@@ -943,6 +950,21 @@ class Engine:
             c["arming_kept"] = False
             c["step"] = next(i for i, st in enumerate(c["steps"]) if st.get("study"))
             self._a_send_change_step(ctx, e, now_ns, out)
+
+    def _condition_lost(self, g: GatewaySeen) -> str:
+        """Why the gateway, once seen holding the condition in force, no longer holds it ("" if it
+        does, or was never seen with it for this target): only a new gateway process forgets it."""
+        if self._ctx["state"] not in CONDITION_STATES:
+            self._held_target = None
+            return ""
+        target, name, _ = self._change_target(self._ctx)
+        if g.condition == name:
+            self._held_target = target
+            return ""
+        if self._held_target != target:
+            return ""
+        self._held_target = None
+        return f"the gateway reports condition {g.condition!r}, not {name!r}"
 
     def _change_target(self, ctx: dict[str, Any]) -> tuple[str, str, str]:
         """(target, condition name, why) of the condition in force or being applied in this state."""

@@ -622,6 +622,37 @@ def test_a_gateway_restart_mid_task_aborts_and_applies_the_condition_again(study
     assert d.go()["attempt"] == running["attempt"] + 1
 
 
+def test_a_gateway_that_forgets_its_condition_is_a_restart_even_when_its_tick_did_not_go_back(study):
+    # Found by the fault-injection suite: a gateway restarted twice within a second; the server
+    # first saw the third process at a tick above the last it had seen of the second, and the
+    # operator script armed for ever against "no condition set".
+    d = Driver(study)
+    d.to_support_removal()
+    d.gateway = GatewaySeen(5000, "RUNNING", (), "B")
+    d.do("confirm_support_removed")
+    running = d.go()
+    d.gateway = GatewaySeen(6000, "DISARMED", (), None)
+    d.gateway_tick = 6000
+    steps = d.wait(0.001)
+    resets = [r for st in steps for r in st.records if isinstance(r, EventRecord) and r.event == "gateway_reset"]
+    assert len(resets) == 1 and resets[0].detail["condition_lost"] == "the gateway reports condition None, not 'B'"
+    assert d.engine.state == "task_pause" and d.engine.paused
+    assert [e.reason for st in steps for e in st.records if isinstance(e, TrialEnd)] == ["gateway_restart"]
+    assert [c for st in steps for c in d.sent(st)] == ["set_condition"]
+    assert not [r for st in d.wait(0.001) for r in st.records if isinstance(r, EventRecord)
+                and r.event == "gateway_reset"]  # once, not every state while it is applied again
+    assert reapply(d) == ["mrac_settle", "mrac_freeze", "zero", "arm"]
+    assert d.do("resume").accepted and d.go()["attempt"] == running["attempt"] + 1
+
+
+def test_a_gateway_not_yet_seen_with_the_condition_has_not_lost_it(study):
+    d = Driver(study)
+    d.to_support_removal()
+    d.gateway = GatewaySeen(5000, "RUNNING", (), "A")  # the last set's, say: never seen with B for this set
+    steps = d.wait(0.001)
+    assert not [r for st in steps for r in st.records if isinstance(r, EventRecord) and r.event == "gateway_reset"]
+
+
 def test_a_gateway_restart_where_no_condition_is_in_force_is_only_journaled(study):
     d = Driver(study)
     _to_tlx(d)
