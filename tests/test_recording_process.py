@@ -160,7 +160,7 @@ SERVER = textwrap.dedent("""
 
 def test_a_sigkilled_server_loses_nothing_it_handed_over(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", SERVER, str(tmp_path), str(ROOT / "tests"), "2500"],
-                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
         _, pid, folder = proc.stdout.readline().split()
         words = proc.stdout.readline().split()
@@ -168,9 +168,11 @@ def test_a_sigkilled_server_loses_nothing_it_handed_over(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
         wait(lambda: not alive(int(pid)), "the recorder to notice and finish")
+        stderr = proc.stderr.read()  # the recorder's too: it inherited the server's
     finally:
         if proc.poll() is None:
             proc.kill()
+    assert "Traceback" not in stderr, stderr  # nobody to tell is not an error (a broken pipe to the server)
     mcap = Path(folder) / "session.mcap"
     assert rerun_cli("mcap", "check", str(mcap)).returncode == 0  # closed properly by the recorder
     assert sum(topic_counts(mcap).values()) == 2500
