@@ -57,7 +57,7 @@ DEFAULT_SPEED = 4.0  # the deadman's 200 ms is 50 ms of wall time: a busy test m
 DEFAULT_SETS = 1  # one set of the paper's 8 tasks has every phase (its condition is applied after the familiarization)
 DEFAULT_TIME_SCALE = 0.2  # the procedure's own waits (countdown, settling, dwell) shortened, as the other session tests do
 POLL_S = 0.01  # how often the study database is looked at
-STUCK_S = 120.0  # a session that commits no step for this long (wall seconds) is stuck, not slow
+STUCK_S = 120.0  # a session whose procedure has not moved for this long (wall seconds) is stuck, not slow
 WAIT_S = 300.0  # hang guard (wall seconds) for a process to start or end
 
 # The phases a fault can hit, in the order of the procedure. Per phase: the session states it is,
@@ -358,8 +358,10 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
                 raise Aborted(f"the gateway exited:\n{stack.gateway.tail()}")
 
         def wait_until(cond: Callable[[dict[str, Any]], bool], what: str) -> dict[str, Any]:
-            """Until `cond` holds. A session that commits nothing for STUCK_S is stuck (a slow one is not)."""
-            steps, since = -1, time.monotonic()
+            """Until `cond` holds. A session whose procedure has not moved for STUCK_S is stuck (a slow
+            one is not). Moved: its state, pause, set, task or running trial changed; a step that only
+            journals (a refused command retried for ever, a headset that comes and goes) is no progress."""
+            progress, since = None, time.monotonic()
             while True:
                 alive()
                 try:
@@ -369,10 +371,12 @@ def run(kills: int = 20, gateway_restarts: int = 5, headset_restarts: int = 5, *
                     continue
                 if cond(now):
                     return now
-                if now["steps"] != steps:
-                    steps, since = now["steps"], time.monotonic()
+                moved = tuple(now[k] for k in ("status", "state", "paused", "set_index", "task_index", "running"))
+                if moved != progress:
+                    progress, since = moved, time.monotonic()
                 elif time.monotonic() - since > STUCK_S:
-                    raise Aborted(f"stuck: nothing committed for {STUCK_S:g} s while waiting for {what}; last {now}\n"
+                    raise Aborted(f"stuck: the procedure has not moved for {STUCK_S:g} s while waiting for {what}; "
+                                  f"last {now}\n"
                                   f"{stack.tail('serve.log')}")
                 time.sleep(POLL_S)
 
