@@ -268,7 +268,14 @@ def test_requests_before_hello_are_refused_and_other_versions_get_a_reasoned_ref
 
 # ---------------------------------------------------------------------------- late join, drop, rejoin
 
-def test_late_joiner_gets_the_current_state_at_once(link):
+def test_late_joiner_gets_the_current_state_at_once():
+    # The link's clock stands still here, so no refresh (below) can add a copy: the cache alone delivers.
+    frozen = time.monotonic_ns()
+    with HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0), clock_ns=lambda: frozen) as link:
+        _late_joiner_gets_the_current_state(link)
+
+
+def _late_joiner_gets_the_current_state(link: HeadsetLink) -> None:
     state = example("session_state")
     link.publish("session_state", state)
     link.publish("task_goal", goal(1.0, 0.0, index=0))
@@ -290,6 +297,50 @@ def test_late_joiner_gets_the_current_state_at_once(link):
         assert link.stats().lvc_replays >= 4
     finally:
         late.close(goodbye=False)
+
+
+def test_a_cached_message_the_stream_has_not_carried_for_a_second_is_sent_again():
+    # A publisher drops frames at its high-water mark when a subscriber is starved (a busy PC): a
+    # one-time message (a prompt, a state change) must not be lost for good. The link's clock is
+    # stepped by hand: the refresh is due on it, not on the wall.
+    now = [time.monotonic_ns()]
+    ctx = zmq.Context.instance()
+    with HeadsetLink(HeadsetLinkConfig(stream_port=0, request_port=0), clock_ns=lambda: now[0]) as link:
+        sub = ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.SUBSCRIBE, b"")
+        sub.connect(connect_url(HOST, link.stream_port))
+        try:
+            pump = Pump(link)
+
+            def received() -> list[tuple[str, int]]:
+                got = []
+                while sub.poll(0):
+                    topic, data = sub.recv_multipart()
+                    got.append((topic.decode(), json.loads(data)["seq"]))
+                return got
+
+            link.publish("cmo_pose", pose_in_frame(0.3, 0.1, 0.9, yaw=0.2))
+            pump.until(lambda: link.stats().lvc_replays or received(), "the subscriber to join")
+            state = link.publish("session_state", example("session_state"))
+            seen: list[tuple[str, int]] = []
+            pump.until(lambda: seen.extend(received()) or ("session_state", state.seq) in seen, "the state")
+            before = link.stats().lvc_replays
+            for _ in range(99):  # 0.99 s of a 100 Hz pose stream: nothing is due yet
+                now[0] += 10_000_000
+                link.publish("cmo_pose", pose_in_frame(0.3, 0.1, 0.9, yaw=0.2))
+                link.poll(0)
+            seen = [m for m in received() if m[0] == "session_state"]
+            assert seen == [] and link.stats().lvc_replays == before
+            now[0] += 10_000_000  # 1 s since the state was sent
+            link.poll(0)
+            again: list[tuple[str, int]] = []
+            pump.until(lambda: again.extend(received()) or ("session_state", state.seq) in again, "the state again")
+            assert [m for m in again if m[0] == "session_state"] == [("session_state", state.seq)]  # same seq
+            assert "cmo_pose" not in {m[0] for m in again}  # it streams: never due
+            assert link.stats().lvc_replays == before + 1
+        finally:
+            sub.close(0)
 
 
 def test_dropped_headset_is_detected_and_a_rejoin_restores_it(link, sim):

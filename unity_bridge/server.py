@@ -46,6 +46,8 @@ from unity_bridge.config import HeadsetLinkConfig
 log = logging.getLogger("comanip.unity_bridge")
 
 STREAM_LINK = "headset.stream"
+CACHE_REFRESH_MS = 1000
+"""Every cached stream message reaches the stream at least this often (link clock; docs/protocol.md)."""
 REQUEST_LINK = "headset.requests"
 
 _HANDLED = frozenset({"hello", "heartbeat", "clock_ping", "clock_pong", "goodbye"})
@@ -223,6 +225,7 @@ class HeadsetLink:
         self._stream_types = stream_types()
         self._reply_types = reply_types()
         self._cache: dict[str, tuple[bytes, bytes, Message]] = {}
+        self._sent_ns: dict[str, int] = {}  # when each cached topic last reached the stream
         self._clients: dict[str, _Client] = {}
         self._by_identity: dict[bytes, _Client] = {}
         self._session_id: str | None = None
@@ -254,6 +257,7 @@ class HeadsetLink:
         topic, data = type_name.encode(), encode_message(msg)
         self._xpub.send_multipart([topic, data], flags=zmq.NOBLOCK)  # XPUB drops at HWM, never blocks
         self._cache[type_name] = (topic, data, msg)
+        self._sent_ns[type_name] = self._clock_ns()
         self._published += 1
         if self._tap:
             self._tap("out", "*", msg)
@@ -267,6 +271,7 @@ class HeadsetLink:
     def retract(self, type_name: str) -> None:
         """Stop replaying a topic to late joiners (e.g. a prompt that has been answered)."""
         self._cache.pop(type_name, None)
+        self._sent_ns.pop(type_name, None)
 
     def resend(self, type_name: str) -> bool:
         """Send a topic's cached (current) message again, unchanged (same seq), to every subscriber:
@@ -276,6 +281,7 @@ class HeadsetLink:
             return False
         self._xpub.send_multipart([entry[0], entry[1]], flags=zmq.NOBLOCK)
         self._lvc_replays += 1
+        self._sent_ns[type_name] = self._clock_ns()
         return True
 
     def request_alignment(self, client_id: str) -> bool:
@@ -401,10 +407,12 @@ class HeadsetLink:
         self._run_timers(self._clock_ns(), events)
 
     def _replay(self, prefix: bytes) -> None:
-        for topic, data, _ in list(self._cache.values()):
+        now = self._clock_ns()
+        for name, (topic, data, _) in list(self._cache.items()):
             if topic.startswith(prefix):
                 self._xpub.send_multipart([topic, data], flags=zmq.NOBLOCK)
                 self._lvc_replays += 1
+                self._sent_ns[name] = now
 
     def _on_request(self, frames: list[zmq.Frame], t_recv_ns: int, events: list[HeadsetEvent]) -> None:
         identity = frames[0].bytes
@@ -562,7 +570,20 @@ class HeadsetLink:
 
     # timers -------------------------------------------------------------------
 
+    def _refresh_cache(self, now: int) -> None:
+        """Send again each cached message the stream has not carried for CACHE_REFRESH_MS: a frame
+        the publisher dropped at its high-water mark (a subscriber starved on a busy PC) is healed
+        within that time, and a one-time message (a prompt, a state change) is never lost for good.
+        Topics that stream faster (cmo_pose) are never due. Same `seq`: clients apply it again."""
+        due = now - CACHE_REFRESH_MS * 1_000_000
+        for name, (topic, data, _) in list(self._cache.items()):
+            if self._sent_ns.get(name, now) <= due:
+                self._xpub.send_multipart([topic, data], flags=zmq.NOBLOCK)
+                self._lvc_replays += 1
+                self._sent_ns[name] = now
+
     def _run_timers(self, now: int, events: list[HeadsetEvent]) -> None:
+        self._refresh_cache(now)
         timeout_ns = self.config.heartbeat_timeout_ms * 1_000_000
         ping_timeout_ns = self.config.clock_ping_timeout_ms * 1_000_000
         for c in list(self._clients.values()):
@@ -581,6 +602,8 @@ class HeadsetLink:
 
     def _next_timer_ns(self, now: int) -> int:
         nxt = now + 1_000_000_000
+        for name in self._cache:
+            nxt = min(nxt, self._sent_ns.get(name, now) + CACHE_REFRESH_MS * 1_000_000)
         timeout_ns = self.config.heartbeat_timeout_ms * 1_000_000
         for c in self._clients.values():
             if not c.live:

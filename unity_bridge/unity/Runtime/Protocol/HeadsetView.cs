@@ -1,4 +1,5 @@
 using System;
+using System.Collections.Generic;
 
 namespace Comanip.Headset.Protocol
 {
@@ -42,6 +43,8 @@ namespace Comanip.Headset.Protocol
     public sealed class HeadsetView
     {
         private readonly TaskTimer _timer = new TaskTimer();
+        private readonly Dictionary<string, KeyValuePair<long, long>> _lastOfTopic =
+            new Dictionary<string, KeyValuePair<long, long>>();  // topic -> (seq, stamp_ns) last applied
         private bool? _paused;
 
         /// <summary>The live (transparent) CMO pose, Unity frame, relative to the tracking root.</summary>
@@ -81,6 +84,13 @@ namespace Comanip.Headset.Protocol
 
         public void Dispatch(Envelope env, long nowNs)
         {
+            // The server sends a topic's current message again (same seq and stamp) when anyone
+            // subscribes and whenever the stream has not carried it for a second: apply it once, so
+            // a repeated "go" or pause countdown does not restart a timer (docs/protocol.md).
+            KeyValuePair<long, long> last;
+            if (_lastOfTopic.TryGetValue(env.Type, out last) && last.Key == env.Seq && last.Value == env.StampNs)
+                return;
+            _lastOfTopic[env.Type] = new KeyValuePair<long, long>(env.Seq, env.StampNs);
             switch (env.Type)
             {
                 case "cmo_pose":

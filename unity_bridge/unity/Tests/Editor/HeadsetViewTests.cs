@@ -52,6 +52,26 @@ namespace Comanip.Headset.Tests
         }
 
         [Test]
+        public void AMessageSentAgainUnchangedIsAppliedOnce()
+        {
+            var view = new HeadsetView();
+            var log = new List<string>();
+            view.Go += (text, t) => log.Add("go " + t);
+            view.PauseCountdown += (text, left) => log.Add("pause " + left);
+            var go = Msg("ui_prompt", Prompt("go", 0.0));
+            view.Dispatch(go, 10 * S);
+            view.Dispatch(go, 13 * S);  // the stream's refresh (or a replay) of the current prompt
+            Assert.That(view.TaskElapsed(13 * S), Is.EqualTo(3.0).Within(1e-9), "the timer was not set back");
+            var pause = Msg("ui_prompt", Prompt("pause", null, 5.0));
+            view.Dispatch(pause, 14 * S);
+            view.Dispatch(pause, 15 * S);  // the stream's refresh of the current prompt: same seq and stamp
+            CollectionAssert.AreEqual(new[] { "go 0", "pause 5" }, log);
+            var restarted = new MessageEncoder(() => 2);  // a restarted server: seqs start again, new stamps
+            view.Dispatch(Codec.Decode(restarted.Encode("ui_prompt", Prompt("pause", null, 5.0))), 16 * S);
+            CollectionAssert.AreEqual(new[] { "go 0", "pause 5", "pause 5" }, log, "a new message is applied");
+        }
+
+        [Test]
         public void GoalIsShownConvertedOrHidden()
         {
             var view = new HeadsetView();
