@@ -1,9 +1,11 @@
 """Control loop timing and CAN bus load on the simulated robot, and the unpaced simulation's speed.
 
-Run: .venv/bin/python bench/control.py [--seconds 30] [--loaded-seconds 60] [--rates 200 500] [--repeats 3] [--json FILE]
+Run: .venv/bin/python bench/control.py [--seconds 30] [--loaded-seconds 60] [--rates 200 500] [--repeats 3]
+     [--world process|inline] [--speeds 4 10] [--json FILE]
 
 Paced runs (real clock, the command port bound on 127.0.0.1 and a server process heartbeating at 20 Hz,
-the scripted operator arming and running tasks so the base moves): per tick, the start-to-start
+the scripted operator arming and running tasks so the base moves; the simulated world in the loop's
+slack as ``comanip gateway --sim`` runs it, or ``--world process`` in its own process): per tick, the start-to-start
 period, lateness against the schedule, and the loop's compute time (read -> write, excluding the
 simulated world); CAN frames per second on the virtual bus, in both directions, and the bus load
 they would put on the configured bitrate and on the ODrive v3 default of 250 kbit/s (worst-case
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import subprocess
@@ -29,11 +32,13 @@ import numpy as np  # noqa: E402
 
 from gateway.command_port import CommandPort, PortConfig  # noqa: E402
 from gateway.config import Condition, DeadbandShape, ReferencePoint  # noqa: E402
-from gateway.drivers.config import load_hardware_config  # noqa: E402
+from gateway.drivers.config import DEFAULT_PATH, load_hardware_config  # noqa: E402
 from gateway.loop import GatewayLoop, LoopConfig, Pacer, Pacing, RealClock, SimClock, run  # noqa: E402
 from gateway.sim.backend import build_sim  # noqa: E402
 from gateway.sim.episode import CoSimulation  # noqa: E402
 from gateway.sim.operator import OperatorPlan, SimOperator, parse_tasks  # noqa: E402
+from gateway.sim.world_process import build_sim_process  # noqa: E402
+from protocols.timebase import Timebase  # noqa: E402
 from gateway.kinematics.frames import Pose  # noqa: E402
 
 HW = load_hardware_config()
@@ -76,22 +81,43 @@ def hogs(n: int) -> list[subprocess.Popen]:
     return [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(n)]
 
 
-def paced(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = Pacing()) -> dict:
-    clock = RealClock()
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds a process has used (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def paced(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = Pacing(), world_mode: str = "inline",
+          speed: float = 1.0) -> dict:
+    """The gateway paced on the simulated robot: the world stepped in the loop's slack (``inline``, the
+    CLI's default) or in its own process (``process``); the scripted operator arms and runs tasks."""
+    clock = RealClock(Timebase(speed))
     cfg = LoopConfig(rate_hz=rate, swerve=HW.swerve)
     port = CommandPort(PortConfig(command_port=0, state_port=0), clock_ns=clock.now_ns)
     holder = {}
-    devices, wiring, world = build_sim(HW, cfg, clock, goal_source=lambda t: holder["op"].goal(t), capture_can=True)
+    remote = world = None
+    if world_mode == "process":
+        devices, wiring, remote = build_sim_process(HW, DEFAULT_PATH, cfg, clock, goal_from=None, capture_can=True)
+        capture = remote.capture
+    else:
+        devices, wiring, world = build_sim(HW, cfg, clock, goal_source=lambda t: holder["op"].goal(t), capture_can=True)
+        capture = world.capture
     loop = GatewayLoop(devices, wiring, cfg, port=port)
     pacer = Pacer(clock, round(1e9 / rate), port=port, pacing=pacing)
     for dev in devices.all():
         dev.wait_hook = pacer.wait
-    world.wait = pacer.wait
-    op = SimOperator(loop, world, OperatorPlan(condition=CONDITION, tasks=TASKS, pause_s=1.0))
-    holder["op"] = op
-    world.on_step.append(op)
     starts, compute = [], []
     trips: list[str] = []
+    last = {"cmo": None, "goal": None}
+    plan = OperatorPlan(condition=CONDITION, tasks=TASKS, pause_s=1.0)
+    if world is not None:
+        world.wait = pacer.wait
+        op = SimOperator(loop, world, plan)
+        world.on_step.append(op)
+        world.on_step.append(lambda _now: capture.drain())
+    else:  # the operator in this process, on the gateway's estimate of the CMO; its goals sent to the world
+        op = SimOperator(loop, None, plan, cmo=lambda: last["cmo"])
+    holder["op"] = op
 
     def listener(r) -> None:
         starts.append(r.t_ns)
@@ -99,23 +125,38 @@ def paced(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing =
         for t in r.decision.transitions:
             if t.target.value == "ESTOP" and t.source.value != "ESTOP":
                 trips.append("; ".join(t.reasons))
-
-    def count_frames(_now: int) -> None:
-        world.capture.drain()
+        if remote is not None:
+            capture.drain()
+            if r.estimate.cmo is not None:
+                last["cmo"] = r.estimate.cmo
+            if last["cmo"] is not None:
+                op(r.t_ns)
+                goal = op.goal(r.t_ns)
+                if goal is not last["goal"]:
+                    last["goal"] = goal
+                    remote.show_goal(goal)
 
     loop.listeners.append(listener)
-    world.on_step.append(count_frames)
     hb = heartbeater(port.command_port)
     load = hogs(competitors)
+    world_cpu = 0.0
     try:
         loop.connect()
+        cpu0 = _cpu_s(remote.proc.pid) if remote is not None else 0.0
+        c0 = time.process_time()
         stats = run(loop, clock, world=world, duration_s=seconds, pacer=pacer, pacing=pacing)
+        gateway_cpu = time.process_time() - c0
+        if remote is not None:
+            world_cpu = _cpu_s(remote.proc.pid) - cpu0
     finally:
         for proc in (hb, *load):
             proc.kill()
             proc.wait()
         loop.close()
-        world.close()
+        if world is not None:
+            world.close()
+        if remote is not None:
+            remote.close()
         port.close()
     elapsed = (starts[-1] - starts[0]) / 1e9
     periods = np.diff(np.asarray(starts)) / 1e6
@@ -124,9 +165,11 @@ def paced(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing =
     return {
         "rate": rate, "ticks": stats.ticks, "overruns": stats.overruns, "periods": periods,
         "jitter": np.abs(periods - period_ms), "compute_us": np.asarray(compute) / 1e3,
-        "frames_per_s": world.capture.frames_total / elapsed, "bits_per_s": world.capture.bits_total / elapsed,
+        "frames_per_s": capture.frames_total / elapsed, "bits_per_s": capture.bits_total / elapsed,
         "tasks_done": len(op.results), "late_ms_final": float(lateness[-1]), "trips": trips,
         "gc": (stats.gc_collections, stats.gc_skipped), "running": op.loop.supervisor.state.value,
+        "gateway_cpu_frac": gateway_cpu / (elapsed / speed), "world_cpu_frac": world_cpu / (elapsed / speed),
+        "world": world_mode, "speed": speed,
     }
 
 
@@ -209,6 +252,8 @@ def report_paced(r: dict, floor: np.ndarray, label: str) -> float:
           f"{pct(r['compute_us'], 50) / (1e6 / rate):.1%} of the period; "
           f"gc in the slack {r['gc'][0]}, skipped {r['gc'][1]}")
     bitrate = HW.odrive.bitrate
+    world_cpu = f", the world's process {r['world_cpu_frac']:.0%}" if r["world"] == "process" else " (world inline)"
+    print(f"  CPU: the gateway's process {r['gateway_cpu_frac']:.0%} of a core{world_cpu}")
     print(f"  CAN {r['frames_per_s']:.0f} frames/s, {r['bits_per_s'] / 1000:.1f} kbit/s: "
           f"{r['bits_per_s'] / bitrate:.1%} of {bitrate / 1000:g} kbit/s, "
           f"{r['bits_per_s'] / 250_000:.1%} of 250 kbit/s")
@@ -223,6 +268,10 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="unpaced repetitions")
     ap.add_argument("--sim-seconds", type=float, default=20.0, help="simulated seconds per unpaced repetition")
     ap.add_argument("--spin-margin", type=float, default=Pacing().spin_margin_s * 1e3, help="ms spun before each deadline")
+    ap.add_argument("--world", choices=("inline", "process"), default="inline",
+                    help="paced runs: the simulated world inline in the slack (the CLI's default) or in its own process")
+    ap.add_argument("--speeds", type=float, nargs="*", default=[4.0, 10.0],
+                    help="extra 200 Hz paced runs this many times faster than real time (--speed), 10 s simulated each")
     ap.add_argument("--json", type=Path, help="write the headline figures to this file")
     args = ap.parse_args()
     pacing = Pacing(spin_margin_s=args.spin_margin / 1e3)
@@ -234,7 +283,7 @@ def main() -> int:
           f"{HW.odrive.bus_load() * bitrate / 250_000:.1%} at 250 kbit/s; spin margin {args.spin_margin:g} ms")
     for rate in args.rates:
         floor = bare(rate, min(10.0, args.seconds), pacing=pacing)
-        r = paced(rate, args.seconds, pacing=pacing)
+        r = paced(rate, args.seconds, pacing=pacing, world_mode=args.world)
         ratio = report_paced(r, floor, f"paced {rate:g} Hz, {args.seconds:g} s")
         key = f"{rate:g}hz"
         figures[f"jitter_p99_ratio_{key}"] = ratio
@@ -245,12 +294,23 @@ def main() -> int:
         figures[f"overruns_{key}"] = r["overruns"]
         figures[f"can_bus_load_{key}"] = r["bits_per_s"] / bitrate
     floor = bare(200.0, min(10.0, args.loaded_seconds), competitors=2, pacing=pacing)
-    r = paced(200.0, args.loaded_seconds, competitors=2, pacing=pacing)
+    r = paced(200.0, args.loaded_seconds, competitors=2, pacing=pacing, world_mode=args.world)
     ratio = report_paced(r, floor, f"paced 200 Hz beside 2 CPU-bound processes, {args.loaded_seconds:g} s")
     figures["loaded_jitter_p99_ratio_200hz"] = ratio
     figures["loaded_period_err_p99_ms_200hz"] = pct(r["jitter"], 99)
     figures["loaded_bare_period_err_p99_ms_200hz"] = pct(floor, 99)
     figures["loaded_watchdog_trips"] = len(r["trips"])
+    for speed in args.speeds:
+        r = paced(200.0, 10.0, pacing=pacing, world_mode=args.world, speed=speed)
+        key = f"speed{speed:g}"
+        print(f"\npaced 200 Hz at --speed {speed:g}, 10 simulated s: {r['ticks']} ticks, {r['overruns']} overruns "
+              f"({r['overruns'] / max(1, r['ticks']):.1%}), {r['tasks_done']} tasks, {len(r['trips'])} trips"
+              f"{': ' + ' | '.join(t[:100] for t in r['trips'][:2]) if r['trips'] else ''}")
+        print(fmt("compute per tick (us)", r["compute_us"], "us"))
+        world_cpu = f", the world's process {r['world_cpu_frac']:.0%}" if r["world"] == "process" else " (world inline)"
+        print(f"  CPU: the gateway's process {r['gateway_cpu_frac']:.0%} of a core{world_cpu}")
+        figures[f"overrun_frac_{key}"] = r["overruns"] / max(1, r["ticks"])
+        figures[f"trips_{key}"] = len(r["trips"])
     speeds = [unpaced(args.sim_seconds, seed) for seed in range(args.repeats)]
     ideals = [ideal(args.sim_seconds, seed) for seed in range(args.repeats)]
     wall = [s for s, _ in speeds]

@@ -43,6 +43,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed", type=float, default=1.0,
                         help="with --sim: run N times faster than real time on one simulated clock (1 = real time); "
                              "the server and headset simulator must be given the same --speed")
+    parser.add_argument("--world", choices=("inline", "process"), default="inline",
+                        help="with --sim: where the simulated world runs: inline (default), stepped on the loop's "
+                             "thread in its slack; or, paced only, in its own process beside the gateway "
+                             "(docs/gateway.md)")
     parser.add_argument("--spin-margin", type=float, default=Pacing().spin_margin_s * 1e3,
                         help="ms of each tick's slack spent spinning before the deadline (default %(default)g)")
     parser.add_argument("--realtime", action="store_true",
@@ -126,6 +130,10 @@ def run(args: argparse.Namespace) -> int:
         return _fail("--unpaced needs --sim (real hardware runs in real time)")
     if args.speed != 1.0 and not args.sim:
         return _fail("--speed needs --sim (real hardware runs in real time)")
+    if args.world == "process" and not args.sim:
+        return _fail("--world process needs --sim (it says where the simulated world runs)")
+    if args.world == "process" and args.unpaced:
+        return _fail("--unpaced runs the world inline, in lockstep with the loop (docs/gateway.md says why)")
     if args.speed != 1.0 and args.unpaced:
         return _fail("--speed and --unpaced exclude each other (unpaced runs as fast as the CPU allows)")
     try:
@@ -175,14 +183,21 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
         port = CommandPort(port_cfg, clock_ns=clock.now_ns)
     except PortError as exc:
         return _fail(str(exc))
-    world = goal = None
+    world = goal = remote = capture = None
     try:
-        if args.sim:
+        if args.sim and args.world == "process":
+            from gateway.sim.world_process import build_sim_process
+
+            devices, wiring, remote = build_sim_process(hw, args.config, cfg, clock, goal_from=args.goal_from,
+                                                        seed=args.seed, capture_can=args.trace is not None)
+            capture = remote.capture
+        elif args.sim:
             from gateway.sim.backend import GoalSubscriber, build_sim
 
             goal = GoalSubscriber(args.goal_from)
             devices, wiring, world = build_sim(hw, cfg, clock, goal_source=goal, seed=args.seed,
                                                capture_can=args.trace is not None)
+            capture = world.capture
         else:
             from gateway.loop import Wiring
 
@@ -190,7 +205,7 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
                 log.warning("%s: %s is a placeholder that must be measured on the robot (docs/hardware.md)",
                             args.config, key)
             devices, wiring = real_devices(hw, clock), Wiring.from_hardware(hw)
-    except (DriverError, ConfigError) as exc:
+    except (DriverError, ConfigError, RuntimeError) as exc:
         port.close()
         return _fail(str(exc))
     loop = GatewayLoop(devices, wiring, cfg, port=port)
@@ -199,7 +214,7 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
         dev.wait_hook = pacer.wait
     if world is not None:
         world.wait = pacer.wait
-    trace = TraceWriter(args.trace, world.capture if world is not None else None) if args.trace else None
+    trace = TraceWriter(args.trace, capture) if args.trace else None
     if trace is not None:
         loop.listeners.append(trace)
     stop = {"now": False}
@@ -230,6 +245,8 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
             trace.close()
         if world is not None:
             world.close()
+        if remote is not None:
+            remote.close()
         if goal is not None:
             goal.close()
         port.close()

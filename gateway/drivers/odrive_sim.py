@@ -239,7 +239,7 @@ class OdriveSimulator(SimulatedDevice):
         """Open the bus and boot the nodes; ``threaded=False`` leaves the stepping to ``step_to``."""
         if self._bus is not None:
             return self
-        self._bus = SimulatorBus(channel=self.channel, receive_own_messages=False)
+        self._bus = self._open_bus()
         now = self._clock()
         self._last_step_ns = now
         with self._lock:
@@ -250,6 +250,11 @@ class OdriveSimulator(SimulatedDevice):
             self._update_next_due()
         self._launch(threaded, f"odrive-sim-{self.channel}")
         return self
+
+    def _open_bus(self) -> SimulatorBus:
+        """The nodes' end of the channel (a subclass may put them on another bus with ``pending``
+        and ``send_frame``, e.g. the CAN bridge of gateway/drivers/can_bridge.py)."""
+        return SimulatorBus(channel=self.channel, receive_own_messages=False)
 
     def _release(self) -> None:
         if self._bus is not None:

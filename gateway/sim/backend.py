@@ -62,7 +62,7 @@ from protocols import pneumatic as pn
 from protocols.codec import Inbox
 from protocols.transport import STREAM_OPTIONS, make_socket
 
-__all__ = ["CanCapture", "GoalSubscriber", "SimWorld", "build_sim"]
+__all__ = ["CanCapture", "GoalSubscriber", "SimWorld", "build_sim", "new_world", "pressure_simulator"]
 
 log = logging.getLogger("comanip.gateway.sim")
 
@@ -307,6 +307,12 @@ class SimWorld:
         return self._twist
 
     # -- sensor feeds (the plant seen through each device) --------------------------------
+    def wrench_source(self, sensor: str) -> Callable[[int], Sequence[float]]:
+        """What the named F/T sensor measures: its share of the participant's push on a handle,
+        or the arm's force on the CMO for the robot's sensor."""
+        handles = self.loop_config.handle_sensors
+        return self.handle_wrench(1.0 / len(handles)) if sensor in handles else self.robot_wrench
+
     def handle_wrench(self, share: float) -> Callable[[int], Sequence[float]]:
         """One handle sensor: `share` of the participant's force, in the CMO frame."""
         def source(_t_ns: int) -> Sequence[float]:
@@ -342,9 +348,6 @@ def build_sim(hw: HardwareConfig, loop_config: LoopConfig, clock: Any, *, goal_s
     if not hw.simulated:
         raise ValueError("build_sim needs a configuration whose back ends are all simulated (the *_sim ones); "
                          "this one names real hardware")
-    plant_params = plant or PlantParams(arm=loop_config.arm, cmo=loop_config.cmo, trackers=loop_config.trackers)
-    q_rest = MracGains().q_ref
-    the_plant = PlanarPlant(plant_params, STIFFNESS_PRESETS["medium"], q_rest)
     world_ref: list[SimWorld] = []
 
     def idle(seconds: float) -> None:
@@ -352,13 +355,11 @@ def build_sim(hw: HardwareConfig, loop_config: LoopConfig, clock: Any, *, goal_s
 
     motors = LockstepOdriveAxes(hw.odrive, clock=clock, idle=idle)
     sensors: dict[str, LockstepNetFtSensor] = {}
-    world = SimWorld(clock, hw, loop_config, the_plant, SimulatedLeader(leader or LeaderParams(), _seed_rng(seed)),
-                     goal_source, motors.simulator, {})
+    world = new_world(hw, loop_config, clock, motors.simulator, goal_source, seed=seed, leader=leader, plant=plant)
     world_ref.append(world)
-    shares = {name: 1.0 / len(loop_config.handle_sensors) for name in loop_config.handle_sensors}
     for s in hw.netft.sensors:
-        source = world.handle_wrench(shares[s.name]) if s.name in shares else world.robot_wrench
-        sensors[s.name] = LockstepNetFtSensor(hw.netft, s.name, clock=clock, idle=idle, wrench_source=source)
+        sensors[s.name] = LockstepNetFtSensor(hw.netft, s.name, clock=clock, idle=idle,
+                                              wrench_source=world.wrench_source(s.name))
         world.netft[s.name] = sensors[s.name].simulator
     pressure, poses = _pressure_and_poses(hw, clock, idle, world, joint_tracker_hz)
     if capture_can:
@@ -367,18 +368,35 @@ def build_sim(hw: HardwareConfig, loop_config: LoopConfig, clock: Any, *, goal_s
     return devices, Wiring.from_hardware(hw), world
 
 
+def new_world(hw: HardwareConfig, loop_config: LoopConfig, clock: Any, odrive: OdriveSimulator, goal_source: GoalSource,
+              *, seed: int = 0, leader: LeaderParams | None = None, plant: PlantParams | None = None) -> SimWorld:
+    """Plant and participant around the given ODrive nodes (the F/T, pressure and tracker feeds are
+    added by the caller: in this process behind lockstep drivers, or in the world's own process)."""
+    plant_params = plant or PlantParams(arm=loop_config.arm, cmo=loop_config.cmo, trackers=loop_config.trackers)
+    the_plant = PlanarPlant(plant_params, STIFFNESS_PRESETS["medium"], MracGains().q_ref)
+    return SimWorld(clock, hw, loop_config, the_plant, SimulatedLeader(leader or LeaderParams(), _seed_rng(seed)),
+                    goal_source, odrive, {})
+
+
+def pressure_simulator(config: PneumaticConfig, key: bytes, clock: Clock) -> PressureControllerSim:
+    """The simulated pressure controller the configuration describes, signing with `key`."""
+    return PressureControllerSim(key, joints=len(config.joints), system_id=config.controller_system_id,
+                                 component_id=config.controller_component_id, max_pressure_pa=config.max_pressure_pa,
+                                 sim=config.sim, port=config.controller_port, clock=clock)
+
+
 def _pressure_and_poses(hw: HardwareConfig, clock: Any, idle: Idle, world: SimWorld,
                         joint_tracker_hz: float) -> tuple[LockstepPressureLink, SimulatedPoseSource]:
     pressure = LockstepPressureLink(hw.pneumatic, clock=clock, idle=idle)
     world.pressure = pressure.simulator
     world.steppers.append(pressure.simulator.step_to)
-    feed = _TrackerFeed(world, joint_tracker_hz)
+    feed = TrackerFeed(world, joint_tracker_hz)
     world.steppers.append(feed.update)
     poses = SimulatedPoseSource(hw.poses, clock=clock, pose_source=feed)
     return pressure, poses
 
 
-class _TrackerFeed:
+class TrackerFeed:
     """What the simulated VIVE trackers see: the plant's bodies through the tracker offsets.
 
     Computed when the world steps (so the plant's cost is not billed to the gateway's read)
@@ -427,9 +445,6 @@ class LockstepPressureLink(_LockstepPeer, MavlinkPressureLink):
     def __init__(self, config: PneumaticConfig, *, clock: Clock, idle: Idle) -> None:
         key = config.signing_key(None) or os.urandom(pn.KEY_LEN)  # a fresh shared key per run
         super().__init__(config, clock=clock, key=key)
-        self.simulator = PressureControllerSim(
-            key, joints=len(config.joints), system_id=config.controller_system_id,
-            component_id=config.controller_component_id, max_pressure_pa=config.max_pressure_pa,
-            sim=config.sim, port=config.controller_port, clock=clock)
+        self.simulator = pressure_simulator(config, key, clock)
         self._idle = idle
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -77,8 +77,14 @@ class TaskTime:
 class SimOperator:
     """Register with ``world.on_step`` and as the world's goal source."""
 
-    def __init__(self, loop: GatewayLoop, world: SimWorld, plan: OperatorPlan) -> None:
+    def __init__(self, loop: GatewayLoop, world: SimWorld | None, plan: OperatorPlan, *,
+                 cmo: Callable[[], Pose] | None = None) -> None:
         self.loop, self.world, self.plan = loop, world, plan
+        if cmo is None:
+            if world is None:
+                raise ValueError("a scripted operator needs the world or another view of the CMO")
+            cmo = lambda: world.state.cmo_pose  # noqa: E731
+        self._cmo = cmo  # where the CMO is: the world's plant, or what the gateway estimates (world in its own process)
         self.results: list[TaskTime] = []
         self.log: list[tuple[int, str, bool, str]] = []  # (t, command, ok, reason)
         self._phase = "start"
@@ -126,7 +132,7 @@ class SimOperator:
                 self._enter("arming", now)
         elif self._phase == "arming":
             if self.loop.supervisor.state is State.RUNNING:
-                self._start = self.world.state.cmo_pose
+                self._start = self._cmo()
                 self._next_task(now)
             elif since > 5.0:
                 self._phase, self._failure = "failed", f"never RUNNING: {self.loop.supervisor.state.value}"
@@ -149,13 +155,13 @@ class SimOperator:
         self._goal = Pose(base.position + np.array([dx, dy, 0.0]), self._start.quaternion)
         self._inside_ns = None
         self._path = 0.0
-        self._prev_xy = self.world.state.cmo_pose.position[:2].copy()
+        self._prev_xy = self._cmo().position[:2].copy()
         self._enter("task", now)
 
     def _watch_task(self, now: int) -> None:
         p = self.plan
         assert self._goal is not None and self._prev_xy is not None
-        xy = self.world.state.cmo_pose.position[:2]
+        xy = self._cmo().position[:2]
         self._path += float(np.hypot(*(xy - self._prev_xy)))
         self._prev_xy = xy.copy()
         inside = math.hypot(*(xy - self._goal.position[:2])) <= p.completion_tol_m
