@@ -286,7 +286,7 @@ def _serve(args: argparse.Namespace) -> int:
         f"({'resuming at ' + session.row.state if session.row.steps else 'new'}); data in {args.data}")
     from experiment_server.recording.manifest import machine_label
 
-    hosts = {"experiment_server": machine_label(),
+    hosts = {"experiment_server": machine_label(session.study.host_name),
              "headset_link": f"{args.host}:{args.headset_stream_port}",
              "gateway": f"{args.gateway}:{args.gateway_command_port}"}
     recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live, hosts=hosts,

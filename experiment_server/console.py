@@ -519,6 +519,7 @@ def run_session(runner: Runner, operator: Any, *, linger_s: float = 0.3,
 
 def _drive(runner: Runner, operator: Any, linger_s: float, should_stop: Callable[[], bool]) -> int:
     runner.begin()
+    operator.report(runner.privacy_notice)  # once per session: where the notes typed here are stored
     ended_at: float | None = None
     warned = ""
     while not should_stop():

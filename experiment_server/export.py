@@ -5,18 +5,24 @@ is not exported), `tlx.csv` one per administration, `survey_answers.csv` one per
 `events.csv` and `operator_actions.csv` the journal. The first columns of the first three are
 exactly the analysis contract; extra columns follow them. Files are written to a temporary
 name and renamed, so a reader never sees half a table.
+
+Free text typed by the operator (notes, abort and pause reasons, wherever quoted: `abort_reason`,
+`detail`, `args`, `reason`) is written as `[redacted]` when the session's study file says
+`privacy.free_text: redact` (experiment_server/privacy.py); study.db keeps it.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 from experiment_server.db import StudyDb
+from experiment_server.privacy import Redactor, session_redactors
 
 __all__ = ["TABLES", "export_tables"]
 
@@ -63,6 +69,19 @@ def _write(path: Path, columns: Sequence[str], rows: Iterable[Sequence[Any]]) ->
     return n
 
 
+def _args(redactor: Redactor, args: str | None) -> str | None:
+    """operator_actions.args: the typed arguments redacted whole, the others where they quote one."""
+    if not redactor.active or not args:
+        return args
+    try:
+        obj = json.loads(args)
+    except ValueError:
+        return redactor.text(args)
+    if not isinstance(obj, dict):
+        return redactor.json_text(args)
+    return json.dumps(redactor.args(obj), sort_keys=True, separators=(",", ":"))
+
+
 def export_tables(db: StudyDb, out_dir: Path, session_ids: Sequence[str] | None = None) -> dict[str, int]:
     """Write the five tables for the given sessions (all when None); returns rows per file."""
     out_dir = Path(out_dir)
@@ -73,6 +92,9 @@ def export_tables(db: StudyDb, out_dir: Path, session_ids: Sequence[str] | None 
     ids = list(session_ids)
     q = lambda sql: db.query(sql.replace("{ids}", marks), ids)  # noqa: E731
     counts: dict[str, int] = {}
+    redactors = session_redactors(db, ids)
+    text = lambda r, v: redactors[r["session_id"]].text(v) if isinstance(v, str) else v  # noqa: E731
+    json_text = lambda r, v: redactors[r["session_id"]].json_text(v)  # noqa: E731
 
     trials = q("""SELECT s.participant_id, t.* FROM trials t JOIN sessions s USING (session_id)
                   WHERE t.session_id IN ({ids}) AND t.status IN ('completed', 'aborted')
@@ -80,7 +102,7 @@ def export_tables(db: StudyDb, out_dir: Path, session_ids: Sequence[str] | None 
     counts["trials.csv"] = _write(out_dir / "trials.csv", TRIAL_COLUMNS + TRIAL_EXTRA, (
         [r["participant_id"], r["session_id"], r["set_index"], r["condition"], bool(r["counts_for_analysis"]),
          r["task"], r["attempt"], r["status"], r["go_ns"], r["completed_ns"], r["goal_x"], r["goal_y"],
-         r["goal_yaw"], r["start_x"], r["start_y"], r["task_index"], r["abort_reason"], r["confirmed_ns"],
+         r["goal_yaw"], r["start_x"], r["start_y"], r["task_index"], text(r, r["abort_reason"]), r["confirmed_ns"],
          r["ended_ns"], r["go_cmo_x"], r["go_cmo_y"], r["go_cmo_yaw"], r["path_length_m"], r["go_utc"]]
         for r in trials))
 
@@ -102,11 +124,11 @@ def export_tables(db: StudyDb, out_dir: Path, session_ids: Sequence[str] | None 
                   WHERE e.session_id IN ({ids}) ORDER BY e.event_id""")
     counts["events.csv"] = _write(out_dir / "events.csv", EVENT_COLUMNS, (
         [r["participant_id"], r["session_id"], r["event_id"], r["t_ns"], r["utc"], r["event"], r["state"],
-         r["detail"]] for r in events))
+         json_text(r, r["detail"])] for r in events))
 
     actions = q("""SELECT s.participant_id, a.* FROM operator_actions a JOIN sessions s USING (session_id)
                    WHERE a.session_id IN ({ids}) ORDER BY a.action_id""")
     counts["operator_actions.csv"] = _write(out_dir / "operator_actions.csv", ACTION_COLUMNS, (
-        [r["participant_id"], r["session_id"], r["action_id"], r["t_ns"], r["utc"], r["action"], r["args"],
-         bool(r["ok"]), r["reason"]] for r in actions))
+        [r["participant_id"], r["session_id"], r["action_id"], r["t_ns"], r["utc"], r["action"],
+         _args(redactors[r["session_id"]], r["args"]), bool(r["ok"]), text(r, r["reason"])] for r in actions))
     return counts

@@ -7,12 +7,15 @@ is stored: no name, no contact, no demographics; consent is recorded per session
 version and the time (the `consents` table). A lab that needs to link an id to a person keeps
 that key on paper or in its own protected system, outside the data directory.
 
-Withdrawal deletes every database row of the participant and every file of their sessions,
-and returns what was removed so the operator can confirm it to the participant. Tables written
-outside the session folders by `comanip export` and `comanip analyze` are not deleted (they are
-the operator's copies, possibly shared): the data directory records where they were written
-(sessions.record_output), and the withdrawal lists each such folder that still names the person
-or one of their sessions, so the operator can delete it or write it again without them.
+Withdrawal deletes every database row of the participant and every file of their sessions (the
+session folder: session.mcap, session.rrd, plan, manifest, tables/, alignment), and returns what
+was removed so the operator can confirm it to the participant. Tables written outside the session
+folders by `comanip export` and `comanip analyze`, and recordings written elsewhere by
+`comanip replay -o` or `comanip recover -o`, are not deleted (they are the operator's copies,
+possibly shared): the data directory records where they were written (sessions.record_output),
+and the withdrawal lists each such folder that still names the person or one of their sessions,
+and each such recording file that still exists, so the operator can delete it (or write the
+tables again without them).
 """
 
 from __future__ import annotations
@@ -79,10 +82,18 @@ def held_elsewhere(outputs: tuple[Output, ...] | list[Output]) -> list[str]:
     """Lines naming the export and analysis folders that still hold a participant's rows."""
     if not outputs:
         return []
-    lines = [f"{len(outputs)} folder(s) written earlier still hold their rows; delete each, or write it again "
-             "without them (`comanip export` / `comanip analyze`):"]
-    what = {"export": "comanip export", "analysis": "comanip analyze"}
-    lines += [f"  {o.path}  ({what.get(o.kind, o.kind)}, {o.utc})" for o in outputs]
+    lines = []
+    folders = [o for o in outputs if o.kind != "recording"]
+    files = [o for o in outputs if o.kind == "recording"]
+    what = {"export": "comanip export", "analysis": "comanip analyze", "recording": "comanip replay/recover -o"}
+    if folders:
+        lines.append(f"{len(folders)} folder(s) written earlier still hold their rows; delete each, or write it again "
+                     "without them (`comanip export` / `comanip analyze`):")
+        lines += [f"  {o.path}  ({what.get(o.kind, o.kind)}, {o.utc})" for o in folders]
+    if files:
+        lines.append(f"{len(files)} recording file(s) written outside the session folders still hold their "
+                     "session; delete each:")
+        lines += [f"  {o.path}  ({what['recording']} of {', '.join(o.sessions)}, {o.utc})" for o in files]
     return lines
 
 

@@ -40,12 +40,13 @@ import math
 import time
 from array import array
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 from experiment_server.completion import CompletionDetector, GoalPose
 from experiment_server.db import StudyDb
 from experiment_server.export import export_tables
+from experiment_server.privacy import Redactor, notice, operator_texts
 from experiment_server.gateway_link import (GatewayAcked, GatewayClock, GatewayHealth, GatewayLink, GatewayLost,
                                             GatewayState)
 from experiment_server.session import (OPERATOR_ACTIONS, EventRecord, GatewayCommand, OperatorRecord, Publish,
@@ -240,6 +241,10 @@ class Runner:
         self.study = session.study
         self.resumed = session.row.steps > 0
         self._journal = Encoder(clock_ns)
+        # Free text typed in this session (a resumed one's too) is redacted in the recording if the study says so.
+        self.redactor = Redactor(self.study.free_text, operator_texts(db, [session.session_id]))
+        self.privacy_notice = notice(self.study.free_text, self.study.free_text_reason)
+        """What the console says once per session about the notes it stores (experiment_server/privacy.py)."""
         self._detector: CompletionDetector | None = None
         self._detector_key: tuple[int, int, int] | None = None
         self._headset_live = False
@@ -348,6 +353,7 @@ class Runner:
     def operator(self, action: str, args: Mapping[str, Any] | None = None) -> Step:
         """An operator action from the console or a script; unknown actions raise UnknownAction."""
         args = dict(args or {})
+        self.redactor.learn(args)  # before any record of it (or quoting it) reaches the recorder
         if action == "tlx":
             event = Event("tlx_answered", {**args, "source": "console"})
         elif action == "survey":
@@ -411,17 +417,19 @@ class Runner:
 
     def _report(self, rec: Any) -> None:
         r = self.recorder
+        red = self.redactor  # the recording gets the study file's privacy.free_text; study.db has the text
         if isinstance(rec, EventRecord):
             r.on_message("session", "out", self._journal.message(
-                "session_event", {"event": rec.event[:64], "state": rec.state[:48], "detail": rec.detail}), None)
+                "session_event", {"event": rec.event[:64], "state": rec.state[:48], "detail": red.value(rec.detail)}),
+                None)
         elif isinstance(rec, OperatorRecord):
             r.on_message("session", "out", self._journal.message(
-                "operator_action", {"action": rec.action[:48], "args": rec.args, "ok": rec.ok,
-                                    "reason": rec.reason[:256]}), None)
+                "operator_action", {"action": rec.action[:48], "args": red.args(rec.args), "ok": rec.ok,
+                                    "reason": red.text(rec.reason)[:256]}), None)
         elif isinstance(rec, TrialStart):
             r.on_trial_begin(rec)
         elif isinstance(rec, TrialEnd):
-            r.on_trial_end(rec)
+            r.on_trial_end(replace(rec, reason=red.text(rec.reason)) if rec.reason else rec)
         elif isinstance(rec, SetBegin):
             r.on_set_begin(rec)
         elif isinstance(rec, SetEnd):

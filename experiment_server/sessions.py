@@ -76,9 +76,10 @@ def write_json_atomic(path: Path, obj: object) -> None:
 
 @dataclass(frozen=True)
 class Output:
-    """A folder `comanip export` or `comanip analyze` wrote from some sessions."""
+    """A folder `comanip export` or `comanip analyze` wrote from some sessions, or a recording file
+    `comanip replay -o` / `comanip recover -o` wrote outside the session folder."""
 
-    kind: str  # export | analysis
+    kind: str  # export | analysis | recording
     path: str
     sessions: tuple[str, ...]
     utc: str
@@ -107,6 +108,16 @@ def record_analysis(out: Path, session_folders: list[Path]) -> None:
             by_data.setdefault(data, []).append(folder.name)
     for data, sids in by_data.items():
         record_output(data, "analysis", out, sids)
+
+
+def record_recording_copy(out: Path, source_mcap: Path) -> None:
+    """`comanip replay -o` / `comanip recover -o` wrote a recording of the session whose MCAP is
+    `source_mcap` to `out`: record it in that session's data directory (a withdrawal names the file)."""
+    folder = Path(source_mcap).resolve().parent
+    data = folder.parent.parent
+    if folder.parent.name == "sessions" and (data / DB_NAME).exists():
+        if Path(out).resolve().parent != folder:  # a file in the session folder goes with it
+            record_output(data, "recording", out, [folder.name])
 
 
 def _outputs(data_dir: Path) -> list[Output]:
@@ -146,8 +157,10 @@ def outputs_holding(data_dir: Path, participant_id: str, session_ids: list[str])
         if wanted & set(o.sessions):
             seen[o.path] = o
     needles = (participant_id, *session_ids)
+    # A recording copy is one session's, compressed (nothing to grep): listed while the file exists.
     return [o for o in sorted(seen.values(), key=lambda o: o.utc, reverse=True)
-            if Path(o.path).is_dir() and _mentions(Path(o.path), needles)]
+            if (o.kind == "recording" and Path(o.path).is_file())
+            or (Path(o.path).is_dir() and _mentions(Path(o.path), needles))]
 
 
 def forget_outputs(data_dir: Path, session_ids: list[str]) -> None:

@@ -173,6 +173,13 @@ class Study:
     post: Questionnaire
     tlx_weighting: str
     condition_change: tuple[ChangeStep, ...] = DEFAULT_CONDITION_CHANGE
+    free_text: str = "redact"
+    """`privacy.free_text`: what exports and recordings get of free text typed by the operator (notes,
+    abort and pause reasons): `keep` it, or `redact` it (experiment_server/privacy.py)."""
+    free_text_reason: str = ""
+    """`privacy.reason`: why the study chose `free_text` (required with it, shown to the operator)."""
+    host_name: str = "label"
+    """`privacy.host_name`: `label` (a digest of the host name in manifest.json) or `record` (the name)."""
     source: str = field(default="<study>", compare=False)
     digest: str = field(default="", compare=False)
     text: str = field(default="", compare=False, repr=False)
@@ -390,8 +397,10 @@ def _questionnaire(ctx: _Ctx, raw: Any, path: str, qid: str) -> Questionnaire:
 
 _TOP = {"study", "consent", "task_sets", "sets_per_participant", "unique_sets_across_participants", "conditions",
         "condition_order", "condition_change", "analysis", "familiarization", "timing", "completion",
-        "workspace_origin", "questionnaires"}
-_TOP_REQUIRED = _TOP - {"unique_sets_across_participants", "workspace_origin", "condition_change"}
+        "workspace_origin", "questionnaires", "privacy"}
+_TOP_REQUIRED = _TOP - {"unique_sets_across_participants", "workspace_origin", "condition_change", "privacy"}
+FREE_TEXT_CHOICES: tuple[str, ...] = ("keep", "redact")
+HOST_NAME_CHOICES: tuple[str, ...] = ("label", "record")
 
 
 def _condition_change(ctx: _Ctx, raw: Any) -> tuple[ChangeStep, ...]:
@@ -501,6 +510,12 @@ def _build(tree: Any, ctx: _Ctx) -> dict[str, Any]:
     if not _bool(ctx, tlx.get("after_each_set", True), "questionnaires.tlx.after_each_set"):
         raise ctx.error("questionnaires.tlx.after_each_set", "must be true: the procedure asks the TLX after every set")
     out["tlx_weighting"] = _choice(ctx, tlx["weighting"], "questionnaires.tlx.weighting", TLX_WEIGHTING)
+
+    if "privacy" in top:  # without it: free text redacted, the machine a label (the safe defaults)
+        pv = _mapping(ctx, top["privacy"], "privacy", {"free_text", "reason", "host_name"}, {"free_text", "reason"})
+        out["free_text"] = _choice(ctx, pv["free_text"], "privacy.free_text", FREE_TEXT_CHOICES)
+        out["free_text_reason"] = _str(ctx, pv["reason"], "privacy.reason", max_len=500)
+        out["host_name"] = _choice(ctx, pv.get("host_name", "label"), "privacy.host_name", HOST_NAME_CHOICES)
     return out
 
 

@@ -187,3 +187,16 @@ questionnaires:
     # are asked once, after the first set, and those weights score every set (asking them 16
     # times tires participants); raw TLX is stored for every set as well.
     weighting: first_set
+
+# What leaves the operator PC about people (docs/security.md, "Privacy"). CHOSEN: the paper
+# says nothing about it; these are the safe defaults, the same as leaving this section out.
+privacy:
+  # Free text typed at the console (notes, abort and pause reasons) is kept verbatim in study.db
+  # on this PC (the operator needs it; `comanip participant withdraw` erases it) and is written as
+  # "[redacted]" in exports, tables/, session.mcap and session.rrd, which are copied to analysts
+  # and archives. `keep` writes it verbatim everywhere.
+  free_text: redact
+  reason: "Notes may name or describe a person; the recordings and tables are shared, the database is not."
+  # label: manifest.json names this PC by a digest of its host name (or COMANIP_HOST_NAME);
+  # record: by its host name, which may name a person ("janes-laptop").
+  host_name: label

@@ -102,7 +102,7 @@ class FolderRecorder(NullRecorder):
             "folder": str(session.folder), "session_id": session.session_id,
             "participant_id": session.participant_id, "endpoint": self.endpoint, "resumed": resumed,
             "study_path": str(self._study_path),
-            "hosts": hosts or {"experiment_server": machine_label()},
+            "hosts": hosts or {"experiment_server": machine_label(session.study.host_name)},
             "seeds": {"study_seed": session.study.seed, "plan_seed": getattr(session.row, "plan_seed", None)},
             "manifest": dict(manifest_extra or {}), "live": live, "rerun_rate_hz": rerun_rate_hz,
             "flush_interval_s": flush_interval_s, "capacity": capacity,
@@ -303,7 +303,7 @@ class FolderRecorder(NullRecorder):
             manifest = build_manifest(
                 session_id=s.session_id, participant_id=s.participant_id, study_path=self._study_path,
                 seeds={"study_seed": s.study.seed, "plan_seed": getattr(s.row, "plan_seed", None)},
-                hosts={"experiment_server": machine_label()}, clock_offsets=self.clock_offsets,
+                hosts={"experiment_server": machine_label(s.study.host_name)}, clock_offsets=self.clock_offsets,
                 extra={"files": {"mcap": MCAP_NAME, "rrd": RRD_NAME, "plan": "plan.json"},
                        "recording": {**self.stats(), "messages_flushed_before_stop": self.flushed,
                                      "recorder_exit_status": code}})

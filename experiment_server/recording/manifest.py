@@ -3,7 +3,8 @@
 Written at session start and rewritten at the end (with the clock offsets seen), atomically, so a
 crash never leaves a half-written manifest. Hosts are the link endpoints and a label for the
 machine: a digest of its host name (the same PC gets the same label, and a host name that names a
-person never reaches the record), or the device name set in COMANIP_HOST_NAME; never user accounts.
+person never reaches the record), or the device name set in COMANIP_HOST_NAME, or the host name if
+the study file says `privacy.host_name: record`; never user accounts.
 """
 
 from __future__ import annotations
@@ -24,12 +25,15 @@ from experiment_server.sessions import write_json_atomic
 MANIFEST_NAME = "manifest.json"
 
 
-def machine_label() -> str:
+def machine_label(host_name: str = "label") -> str:
     """This machine in a record: COMANIP_HOST_NAME if the lab set one, else `host-` + 10 hex digits of
-    the SHA-256 of the host name (stable per machine, not reversible to a name like "janes-laptop")."""
+    the SHA-256 of the host name (stable per machine, not reversible to a name like "janes-laptop");
+    the host name itself only if the study file asks for it (`privacy.host_name: record`)."""
     chosen = os.environ.get("COMANIP_HOST_NAME", "").strip()
     if chosen:
         return chosen[:64]
+    if host_name == "record":
+        return socket.gethostname()[:64]
     return "host-" + hashlib.sha256(socket.gethostname().encode("utf-8")).hexdigest()[:10]
 
 

@@ -27,4 +27,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"kept {report.messages} messages on {report.channels} channels from {args.source}")
     print(f"scan ended at: {report.stopped_at}")
     print(f"wrote {out}")
+    from experiment_server.sessions import record_recording_copy
+
+    record_recording_copy(out, args.source)  # outside the session folder: a withdrawal names this file
     return 0 if report.messages else 1

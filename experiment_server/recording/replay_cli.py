@@ -23,6 +23,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.output is not None:
         n = mcap_to_rrd(mcap_path, args.output, rate_hz=args.rate)
+        from experiment_server.sessions import record_recording_copy
+
+        record_recording_copy(args.output, mcap_path)  # a withdrawal of the participant names this file
         print(f"replayed {n} messages from {mcap_path} into {args.output}")
         print(f"open it with: .venv/bin/rerun {args.output}")
         return 0
