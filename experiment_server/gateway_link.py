@@ -350,7 +350,7 @@ class GatewayLink:
     def _run(self, asked: threading.Event) -> None:
         if self._realtime:  # the heartbeats pre-empt ordinary programs; nothing this thread starts inherits it
             self.realtime_granted = request_realtime(SERVER_LINK_PRIORITY, lock_memory=False, inherit=False,
-                                                     who="gateway link heartbeats")
+                                                     who="gateway link heartbeats", zmq_io=True)
         asked.set()
         try:
             while True:

@@ -228,7 +228,7 @@ def _run_paced(args: argparse.Namespace, hw: Any, cfg: LoopConfig) -> int:
         if args.realtime:
             from protocols.realtime import request_realtime
 
-            granted = request_realtime()
+            granted = request_realtime(zmq_io=True)  # the command port's and state stream's I/O threads too
             (log.info if granted.granted else log.warning)("%s", granted.line())
         faults = loop.connect()
         speed = f" speed {clock.speed:g}x" if clock.speed != 1.0 else ""

@@ -39,6 +39,7 @@ class RealtimeResult:
     mlock: bool | None  # None: not asked for
     notes: tuple[str, ...]
     who: str = ""
+    zmq_io: int | None = None  # ZeroMQ I/O threads made SCHED_FIFO too (None: not asked)
 
     @property
     def granted(self) -> bool:
@@ -47,15 +48,40 @@ class RealtimeResult:
     def line(self) -> str:
         """One line for the console: what was asked, what was granted."""
         got = [f"SCHED_FIFO {'granted' if self.fifo else 'refused'}"]
+        if self.zmq_io is not None:
+            got.append(f"{self.zmq_io} ZeroMQ I/O thread(s) with it")
         if self.mlock is not None:
             got.append(f"mlockall {'granted' if self.mlock else 'refused'}")
         who = f" {self.who}" if self.who else ""
         return f"realtime{who}: " + ", ".join(got) + (f" ({'; '.join(self.notes)})" if self.notes else "")
 
 
+def zmq_io_threads() -> list[int]:
+    """Thread ids of this process's ZeroMQ I/O threads (libzmq names them ``ZMQbg/IO/N``; Linux)."""
+    found = []
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return found
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm", encoding="ascii") as f:
+                if f.read().startswith("ZMQbg/IO"):
+                    found.append(int(tid))
+        except (OSError, ValueError):  # the thread ended meanwhile
+            continue
+    return found
+
+
 def request_realtime(priority: int = DEFAULT_PRIORITY, *, lock_memory: bool = True, inherit: bool = True,
-                     who: str = "") -> RealtimeResult:
-    """Make the calling thread SCHED_FIFO at `priority` (and lock memory); never raises."""
+                     who: str = "", zmq_io: bool = False) -> RealtimeResult:
+    """Make the calling thread SCHED_FIFO at `priority` (and lock memory); never raises.
+
+    `zmq_io`: the ZeroMQ I/O threads that exist now get the same priority. Every message the
+    thread sends or reads passes through them, so a real-time thread behind ordinary I/O threads
+    is delayed as much as an ordinary one (bench/server_load.py found deadman trips so). Asked
+    thread by thread from here, not through libzmq's THREAD_SCHED_POLICY, which aborts the
+    process when the kernel refuses."""
     notes: list[str] = []
     fifo = False
     policy = os.SCHED_FIFO if inherit else os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
@@ -66,8 +92,17 @@ def request_realtime(priority: int = DEFAULT_PRIORITY, *, lock_memory: bool = Tr
         notes.append("SCHED_FIFO: EPERM, needs CAP_SYS_NICE or an rtprio limit (see docs/gateway.md)")
     except (OSError, AttributeError) as exc:
         notes.append(f"SCHED_FIFO: {exc}")
+    io = None
+    if zmq_io and fifo:
+        io = 0
+        for tid in zmq_io_threads():
+            try:
+                os.sched_setscheduler(tid, policy, os.sched_param(priority))
+                io += 1
+            except OSError as exc:
+                notes.append(f"ZeroMQ I/O thread {tid}: {exc}")
     if not lock_memory:
-        return RealtimeResult(fifo, None, tuple(notes), who)
+        return RealtimeResult(fifo, None, tuple(notes), who, io)
     mlock = False
     libc_name = ctypes.util.find_library("c")
     if libc_name is None:
@@ -80,4 +115,4 @@ def request_realtime(priority: int = DEFAULT_PRIORITY, *, lock_memory: bool = Tr
             err = ctypes.get_errno()
             hint = ", needs CAP_IPC_LOCK or a larger memlock limit" if err in (errno.EPERM, errno.ENOMEM) else ""
             notes.append(f"mlockall: {errno.errorcode.get(err, err)}{hint}")
-    return RealtimeResult(fifo, mlock, tuple(notes), who)
+    return RealtimeResult(fifo, mlock, tuple(notes), who, io)

@@ -13,7 +13,7 @@ import threading
 
 import pytest
 
-from protocols.realtime import request_realtime
+from protocols.realtime import request_realtime, zmq_io_threads
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no sched_setscheduler on this OS")
 
@@ -72,9 +72,18 @@ def test_serve_realtime_makes_the_heartbeat_thread_real_time_not_the_caller():
         granted = link.start()  # returns once the I/O thread has asked
         assert granted is not None and granted.fifo == probe.fifo and link.start() is granted
         assert "gateway link heartbeats: SCHED_FIFO" in granted.line()
+        io_threads = zmq_io_threads()
+        assert io_threads  # the link's context has one at least
+        if probe.fifo:  # every message the heartbeats send passes through them
+            assert granted.zmq_io == len(io_threads)
+            assert all(os.sched_getscheduler(t) & ~RESET == os.SCHED_FIFO for t in io_threads)
+        else:
+            assert granted.zmq_io is None
         io = next(t for t in threading.enumerate() if t.name == "gateway-link-io")
         policy = os.sched_getscheduler(io.native_id) & ~RESET
         assert policy == (os.SCHED_FIFO if probe.fifo else os.SCHED_OTHER)
         assert os.sched_getscheduler(0) == os.SCHED_OTHER
     finally:
         link.close()
+        for t in zmq_io_threads():  # this process's other contexts too: the rest of the suite runs ordinary
+            os.sched_setscheduler(t, os.SCHED_OTHER, os.sched_param(0))
