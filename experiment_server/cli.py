@@ -271,6 +271,13 @@ def _serve(args: argparse.Namespace) -> int:
     gateway_keys = CurveClientKeys.load(*args.gateway_keys) if args.gateway_keys else None
     if gateway_keys is None and not _loopback(args.gateway):
         raise CliError(f"the gateway at {args.gateway} is off loopback: give --gateway-keys (CURVE)")
+    if args.realtime:
+        # Before any thread or process is started, so all of them inherit it: a thread that holds
+        # the GIL must not be pre-empted by ordinary programs while the heartbeat thread waits for it
+        # (priority inversion). The recorder process sets itself back to ordinary (bulk work).
+        from protocols.realtime import SERVER_LOOP_PRIORITY, request_realtime
+
+        loop_granted = request_realtime(SERVER_LOOP_PRIORITY, lock_memory=False, who="session loop")
     study = load_study(args.study) if args.study else None
     db = open_db(args.data, create=not getattr(args, "session", None))
     try:
@@ -317,10 +324,8 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_interrupt)
     code = 0
-    if args.realtime:  # this thread runs the session loop; the console thread and the recorder stay ordinary
-        from protocols.realtime import SERVER_LOOP_PRIORITY, request_realtime
-
-        out(request_realtime(SERVER_LOOP_PRIORITY, lock_memory=False, inherit=False, who="session loop").line())
+    if args.realtime:
+        out(loop_granted.line())
         link_granted = gateway.start()
         if link_granted is not None:
             out(link_granted.line())

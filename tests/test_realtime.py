@@ -87,3 +87,21 @@ def test_serve_realtime_makes_the_heartbeat_thread_real_time_not_the_caller():
         link.close()
         for t in zmq_io_threads():  # this process's other contexts too: the rest of the suite runs ordinary
             os.sched_setscheduler(t, os.SCHED_OTHER, os.sched_param(0))
+
+
+def test_the_recorder_started_by_a_real_time_server_sets_itself_back_to_ordinary():
+    code = ("import os, sys; {fix}print(os.sched_getscheduler(0))")
+    fix = "from experiment_server.recording.worker import _ordinary; _ordinary(); "
+
+    def ask() -> dict:
+        result = request_realtime(10, lock_memory=False, who="test")  # inherited by what it starts
+        try:
+            run = [subprocess.run([sys.executable, "-c", code.format(fix=f)], capture_output=True, text=True,
+                                  check=True).stdout for f in ("", fix)]
+        finally:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return {"result": result, "plain": int(run[0]), "recorder": int(run[1])}
+
+    got = _in_thread(ask)
+    assert got["recorder"] == os.SCHED_OTHER
+    assert got["plain"] == (os.SCHED_FIFO if got["result"].fifo else os.SCHED_OTHER)

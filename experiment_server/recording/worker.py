@@ -379,6 +379,16 @@ class Worker:
                 _say(flushed=self.rec.records)
 
 
+def _ordinary() -> None:
+    """Recording is bulk work: under `serve --realtime` this process starts with the server's
+    SCHED_FIFO and sets itself back to the ordinary scheduler (always allowed), before it starts
+    any thread, so it never competes with the session loop or the gateway."""
+    if not hasattr(os, "sched_getscheduler"):
+        return
+    if os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) in (os.SCHED_FIFO, os.SCHED_RR):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -389,6 +399,7 @@ def main(argv: list[str] | None = None) -> int:
                     report["stopped_at"])
         return 0
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _ordinary()
     os.nice(RECORDER_NICE)
     cfg = Config.from_json(sys.stdin.buffer.readline())
     worker = Worker(cfg)
