@@ -214,6 +214,7 @@ class Stack:
             self.server = subprocess.Popen(
                 [sys.executable, "-m", "comanip", "serve", "--session", self.sid, "--data", str(self.data),
                  "--script", str(OPERATOR_SCRIPT), "--speed", f"{self.speed:g}",
+                 *(["--realtime"] if self.gateway is not None and self.gateway.realtime else []),
                  "--headset-stream-port", str(self.stream_port), "--headset-request-port", str(self.request_port),
                  "--gateway-command-port", str(self.command_port), "--gateway-state-port", str(self.state_port)],
                 stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=self.env)

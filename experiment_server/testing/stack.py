@@ -5,6 +5,10 @@ its simulated participant following the goals of the server's headset stream), o
 ``--speed N`` faster on the run's one simulated clock, and reads back what it did from its own
 log: every operator command it judged (`commands`, in order) and every supervisor line. Nothing
 here re-implements a rule of the gateway; the supervisor that judges is gateway/supervisor.py.
+
+Like a lab whose PC runs other programs (docs/running-a-study.md), the gateway and the server
+of a run are started with `--realtime` (`realtime=False`, or COMANIP_TEST_REALTIME=0, does not):
+a test machine is busy too. Where the system refuses SCHED_FIFO both say so and run as before.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from pathlib import Path
 __all__ = ["GatewayCommand", "GatewayProcess", "free_port"]
 
 ROOT = Path(__file__).resolve().parents[2]
+REALTIME = os.environ.get("COMANIP_TEST_REALTIME", "1") != "0"
 _COMMAND = re.compile(r" comanip\.gateway\.loop INFO command (?P<name>\w+)(?: \((?P<why>.*?)\))?: "
                       r"(?P<verdict>ok|refused)(?: - (?P<reason>.*))?$")
 
@@ -45,12 +50,13 @@ class GatewayProcess:
     """`comanip gateway --sim [--speed N]` on free loopback ports, following `goal_port`'s task_goal."""
 
     def __init__(self, goal_port: int, log: Path, *, speed: float = 1.0, seed: int = 0,
-                 extra: tuple[str, ...] = (), start_timeout_s: float = 120.0) -> None:
+                 extra: tuple[str, ...] = (), start_timeout_s: float = 120.0, realtime: bool = REALTIME) -> None:
         self.log = log
         self.speed = speed
+        self.realtime = realtime
         self._argv = [sys.executable, "-m", "comanip", "gateway", "--sim", "--command-port", "0", "--state-port",
                       "0", "--goal-from", f"tcp://127.0.0.1:{goal_port}", "--speed", f"{speed:g}", "--seed", str(seed),
-                      "--log-level", "INFO", *extra]
+                      "--log-level", "INFO", *(["--realtime"] if realtime else []), *extra]
         self._start_timeout_s = start_timeout_s
         self.proc: subprocess.Popen[str] | None = None
         self.command_port = self.state_port = 0
@@ -74,8 +80,9 @@ class GatewayProcess:
         self.command_port, self.state_port = ports
 
     def serve_args(self) -> list[str]:
+        """What `comanip serve` needs to run beside this gateway: its ports, the clock, --realtime."""
         return ["--gateway-command-port", str(self.command_port), "--gateway-state-port", str(self.state_port),
-                "--speed", f"{self.speed:g}"]
+                "--speed", f"{self.speed:g}", *(["--realtime"] if self.realtime else [])]
 
     @property
     def alive(self) -> bool:
