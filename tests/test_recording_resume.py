@@ -22,6 +22,10 @@ from test_session_integration import (AUTO, PAPER, ScriptedPolicy, db_rows, fini
                                       new_session, peers, session_state, start_server, wait_for)
 
 
+SETS = 1  # the paper's first set: a kill mid-set and a resume through the set's end are the case
+KILL_AFTER = 4  # completed tasks before the SIGKILL
+
+
 def last_log_time(mcap: Path) -> int:
     with open(mcap, "rb") as f:
         return make_reader(f).get_summary().statistics.message_end_time
@@ -58,12 +62,12 @@ def wait_gone(pid: int) -> None:
 
 
 def run_then_kill(tmp_path: Path, peers, *, kill_recorder: bool):  # type: ignore[no-untyped-def]
-    """Serve a recorded session (the paper's first 2 sets), SIGKILL the server (and its recorder) after
-    10 tasks, resume to the end."""
+    """Serve a recorded session (the paper's first SETS sets), SIGKILL the server (and its recorder)
+    after KILL_AFTER tasks, resume to the end."""
     from experiment_server.demo import demo_study
 
     data = tmp_path / "data"
-    pid, sid = new_session(data, demo_study(PAPER, 2, tmp_path / "two-sets.yaml"))
+    pid, sid = new_session(data, demo_study(PAPER, SETS, tmp_path / "paper-first-sets.yaml"))
     p = peers(ScriptedPolicy(seed=3, answer_delay_s=0.05))
     script = tmp_path / "script.yaml"
     script.write_text(AUTO.read_text(), encoding="utf-8")
@@ -72,7 +76,7 @@ def run_then_kill(tmp_path: Path, peers, *, kill_recorder: bool):  # type: ignor
 
     proc = start_server(data, sid, script, p, log)
     try:
-        wait_for(data, proc, lambda: session_state(data, sid)[2] >= 10, "10 completed tasks")
+        wait_for(data, proc, lambda: session_state(data, sid)[2] >= KILL_AFTER, f"{KILL_AFTER} completed tasks")
         if kill_recorder:
             time.sleep(2.5)  # at least one of the recorder's once-a-second flushes closes a chunk with those goals
         assert proc.poll() is None, "the session ended before the kill"
@@ -101,14 +105,14 @@ def check_one_recording(data: Path, sid: str, folder: Path) -> None:
     assert list((folder / "parts").glob("session.part1.mcap")), "the first run's recording is kept as a part"
     goals = task_goals(mcap)
     first_run_goals = task_goals(folder / "parts" / "session.part1.mcap")
-    assert len(first_run_goals) >= 10
+    assert len(first_run_goals) >= KILL_AFTER
     assert set(first_run_goals) <= set(goals)          # nothing of the first run was dropped by the merge
     # Every task of the plan has its goal in the one file, except a goal published after the first
     # run's last recorded message (what a crash may cost: the open chunk, or nothing).
     recorded_until = last_log_time(folder / "parts" / "session.part1.mcap")
     go = {(s, t): g for s, t, g in db_rows(data, "SELECT set_index, task_index, MIN(go_ns) FROM trials "
                                                  "WHERE session_id = ? GROUP BY set_index, task_index", sid)}
-    assert len(go) == 2 * 8
+    assert len(go) == SETS * 8
     missing = set(go) - {(s, t) for s, t, _ in goals}
     assert all(go[k] >= recorded_until - 50_000_000 for k in missing), (missing, recorded_until)
     manifest = json.loads((folder / "manifest.json").read_text())
