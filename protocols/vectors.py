@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from protocols.clock import best_estimate, clock_sample
-from protocols.codec import MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Message, encode_message
+from protocols.codec import INT64_MAX, INT64_MIN, MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Message, encode_message
 from protocols.frames import position_to_unity, quaternion_to_unity
 from protocols.schema import message_types
 
@@ -53,6 +53,23 @@ def message_vectors() -> dict:
              "ratings": {"mental": 33, "physical": 60, "temporal": 40, "performance": 25, "effort": 55, "frustration": 20}}})},
         {"name": "NaN is not JSON", "reason": "malformed",
          "wire": wire(first).replace('"ack_seq":17', '"ack_seq":NaN')},
+        {"name": "Infinity is not JSON", "reason": "malformed",
+         "wire": wire(first).replace('"ack_seq":17', '"ack_seq":Infinity')},
+        {"name": "-Infinity is not JSON", "reason": "malformed",
+         "wire": wire(first).replace('"ack_seq":17', '"ack_seq":-Infinity')},
+        # Valid JSON whose numbers no double or int64 holds: refused by range, not as malformed.
+        {"name": "1e400 overflows a double", "reason": "non_finite",
+         "wire": wire(first).replace('"ack_seq":17', '"ack_seq":1e400')},
+        {"name": "-1e400 overflows a double", "reason": "non_finite",
+         "wire": wire(first).replace('"stamp_ns":1000000000', '"stamp_ns":-1e400')},
+        {"name": "a 401-digit decimal overflows a double", "reason": "non_finite",
+         "wire": wire(first).replace('"ack_seq":17', '"ack_seq":1' + "0" * 400 + ".5")},
+        {"name": "integer one above int64", "reason": "integer_out_of_range",
+         "wire": wire(first).replace('"seq":0', '"seq":%d' % (INT64_MAX + 1))},
+        {"name": "integer one below int64", "reason": "integer_out_of_range",
+         "wire": wire(first).replace('"ack_seq":17', '"ack_seq":%d' % (INT64_MIN - 1))},
+        {"name": "integer of 1000 digits", "reason": "integer_out_of_range",
+         "wire": wire(first).replace('"ack_seq":17', '"ack_seq":' + "9" * 1000)},
         {"name": "oversized", "reason": "oversized",
          "wire": wire({**first, "payload": {"pad": "x" * MAX_MESSAGE_BYTES}})},
     ]

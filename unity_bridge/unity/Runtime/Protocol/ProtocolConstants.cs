@@ -27,5 +27,9 @@ namespace Comanip.Headset.Protocol
         public const string UnknownType = "unknown_type";
         public const string WrongVersion = "wrong_version";
         public const string InvalidPayload = "invalid_payload";
+        /// <summary>A number literal that overflows a double (<c>1e400</c>); the words NaN/Infinity are Malformed.</summary>
+        public const string NonFinite = "non_finite";
+        /// <summary>An integer literal outside int64, however many digits.</summary>
+        public const string IntegerOutOfRange = "integer_out_of_range";
     }
 }

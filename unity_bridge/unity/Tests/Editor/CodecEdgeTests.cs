@@ -81,6 +81,40 @@ namespace Comanip.Headset.Tests
         }
 
         [Test]
+        public void NumbersOutOfRangeGetPythonsReasonWhereverTheyAre()
+        {
+            Assert.AreEqual("non_finite", Reason(Ack.Replace("\"ack_seq\":1", "\"ack_seq\":1E+400")), "upper-case exponent");
+            Assert.AreEqual("non_finite", Reason(Ack.Replace("\"ack_seq\":1", "\"ack_seq\":\r\n -1e400\n")), "after line breaks");
+            Assert.AreEqual("integer_out_of_range", Reason(Ack.Replace("\"ack_seq\":1", "\n\"ack_seq\":\n-" + new string('9', 400))), "a long integer on a later line");
+            Assert.AreEqual("integer_out_of_range", Reason(Ack.Replace("\"seq\":0", "\"seq\":18446744073709551616")), "2^64");
+            Assert.AreEqual("malformed", Reason(Ack.Replace("\"stamp_ns\":5", "\"stamp_ns\":-Infinity")), "the word is not a number");
+            Assert.AreEqual("malformed", Reason(Ack.Replace("\"seq\":0", "\"seq\" 1e400")), "the missing colon comes first");
+            Assert.AreEqual("non_finite", Reason(Ack.Replace("\"ack_seq\":1", "\"ack_seq\":1e400x")), "Python converts the number before it sees the x");
+            Assert.AreEqual("malformed", Reason(Ack.Replace("\"seq\":0", "\"seq\":NaN,\"x\":1e400")), "the first problem decides");
+            Assert.AreEqual("non_finite", Reason(Ack.Replace("\"seq\":0", "\"seq\":1e400,\"x\":NaN")), "the first problem decides");
+        }
+
+        [Test]
+        public void NumbersNewtonsoftReadsButPythonRefusesAreMalformed()
+        {
+            Assert.AreEqual("malformed", Reason(Ack.Replace("\"seq\":0", "\"seq\":01")), "leading zero (octal to Newtonsoft)");
+            Assert.AreEqual("malformed", Reason(Ack.Replace("\"seq\":0", "\"seq\":0x10")), "hex");
+            Assert.AreEqual("malformed", Reason(Ack.Replace("\"seq\":0", "\"seq\":.5")), "no digit before the point");
+            Assert.AreEqual("malformed", Reason(Ack.Replace("\"seq\":0", "\"seq\":1.")), "no digit after the point");
+            Assert.AreEqual("accepted", Reason(Ack.Replace("\"reason\":\"\"", "\"reason\":\"1e400 NaN \\\" 01\"")), "words inside a string are text");
+        }
+
+        [Test]
+        public void NumbersInRangeAreNotRefused()
+        {
+            Assert.AreEqual("accepted", Reason(Ack.Replace("\"seq\":0", "\"seq\":9223372036854775807")), "int64 max");
+            JToken t = StrictJson.Parse("[1e308, 1.5e-400, -9223372036854775808]");
+            Assert.AreEqual(1e308, (double)t[0]);
+            Assert.AreEqual(0.0, (double)t[1], "underflow is zero, as in Python");
+            Assert.AreEqual(long.MinValue, (long)t[2]);
+        }
+
+        [Test]
         public void DuplicateNamesKeepTheLastValueAsPythonDoes()
         {
             JToken t = StrictJson.Parse("{\"a\":1,\"a\":2}");
