@@ -10,7 +10,10 @@ period, lateness against the schedule, and the loop's compute time (read -> writ
 simulated world); CAN frames per second on the virtual bus, in both directions, and the bus load
 they would put on the configured bitrate and on the ODrive v3 default of 250 kbit/s (worst-case
 bit stuffing). Baseline in the same run: a bare loop paced the same way that does nothing, which
-is the scheduling floor of this machine. Unpaced: simulated seconds per wall second over
+is the scheduling floor of this machine. The loaded 200 Hz run (two CPU-bound processes the bench
+starts) is run twice: ordinary, and with `--realtime` as a lab would run a busy robot PC (SCHED_FIFO
+for the loop and its ZeroMQ I/O threads, and for the heartbeats' process; the bare loop likewise;
+granted only with the privilege, else it says so and the two runs are alike). Unpaced: simulated seconds per wall second over
 ``--repeats`` runs, against the ideal-driver co-simulation (gateway/sim/episode.py, the same
 controllers and plant with no drivers or wire protocols) measured in the same run.
 """
@@ -38,6 +41,7 @@ from gateway.sim.backend import build_sim  # noqa: E402
 from gateway.sim.episode import CoSimulation  # noqa: E402
 from gateway.sim.operator import OperatorPlan, SimOperator, parse_tasks  # noqa: E402
 from gateway.sim.world_process import build_sim_process  # noqa: E402
+from protocols.realtime import RealtimeResult, request_realtime, zmq_io_threads  # noqa: E402
 from protocols.timebase import Timebase  # noqa: E402
 from gateway.kinematics.frames import Pose  # noqa: E402
 
@@ -54,9 +58,12 @@ def pct(values, q):
 HEARTBEATER = """
 import sys, time, zmq
 from protocols.codec import Encoder
+from protocols.realtime import SERVER_LINK_PRIORITY, request_realtime
 s = zmq.Context().socket(zmq.DEALER)
 s.setsockopt(zmq.LINGER, 0)
 s.connect(f"tcp://127.0.0.1:{sys.argv[1]}")
+if sys.argv[2:] == ["realtime"]:  # as `serve --realtime` asks for its heartbeat thread
+    request_realtime(SERVER_LINK_PRIORITY, lock_memory=False, zmq_io=True)
 enc = Encoder()
 s.send(enc.encode("hello", {"client_id": "bench", "role": "experiment_server", "min_version": 1,
                             "max_version": 1, "software": "bench/control.py"}))
@@ -68,9 +75,29 @@ while True:
 """
 
 
-def heartbeater(port: int) -> subprocess.Popen:
+def heartbeater(port: int, realtime: bool = False) -> subprocess.Popen:
     """The commanding server's deadman heartbeats, from its own process as in a session."""
-    return subprocess.Popen([sys.executable, "-c", HEARTBEATER, str(port)], cwd=Path(__file__).resolve().parents[1])
+    return subprocess.Popen([sys.executable, "-c", HEARTBEATER, str(port), *(["realtime"] if realtime else [])],
+                            cwd=Path(__file__).resolve().parents[1])
+
+
+class _Realtime:
+    """`--realtime` for the loop of this process (and its ZeroMQ I/O threads) for one run, then ordinary again."""
+
+    def __init__(self, on: bool) -> None:
+        self.on = on
+        self.granted: RealtimeResult | None = None
+
+    def __enter__(self) -> _Realtime:
+        if self.on:
+            self.granted = request_realtime(lock_memory=False, zmq_io=True, who="bench loop")
+            print(f"  {self.granted.line()}")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.on:
+            for tid in (0, *zmq_io_threads()):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
 
 
 HOG = "while True: pass"
@@ -88,7 +115,7 @@ def _cpu_s(pid: int) -> float:
 
 
 def paced(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = Pacing(), world_mode: str = "inline",
-          speed: float = 1.0) -> dict:
+          speed: float = 1.0, realtime: bool = False) -> dict:
     """The gateway paced on the simulated robot: the world stepped in the loop's slack (``inline``, the
     CLI's default) or in its own process (``process``); the scripted operator arms and runs tasks."""
     clock = RealClock(Timebase(speed))
@@ -137,14 +164,15 @@ def paced(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing =
                     remote.show_goal(goal)
 
     loop.listeners.append(listener)
-    hb = heartbeater(port.command_port)
+    hb = heartbeater(port.command_port, realtime)
     load = hogs(competitors)
     world_cpu = 0.0
     try:
         loop.connect()
         cpu0 = _cpu_s(remote.proc.pid) if remote is not None else 0.0
         c0 = time.process_time()
-        stats = run(loop, clock, world=world, duration_s=seconds, pacer=pacer, pacing=pacing)
+        with _Realtime(realtime):
+            stats = run(loop, clock, world=world, duration_s=seconds, pacer=pacer, pacing=pacing)
         gateway_cpu = time.process_time() - c0
         if remote is not None:
             world_cpu = _cpu_s(remote.proc.pid) - cpu0
@@ -189,12 +217,14 @@ class _Idle:
         pass
 
 
-def bare(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = Pacing()) -> np.ndarray:
+def bare(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = Pacing(),
+         realtime: bool = False) -> np.ndarray:
     """The scheduling floor: the same deadline pacing (sleep in the poller, then spin) around an empty tick."""
     idle = _Idle(rate)
     load = hogs(competitors)
     try:
-        run(idle, RealClock(), duration_s=seconds, pacing=pacing)  # type: ignore[arg-type]
+        with _Realtime(realtime):
+            run(idle, RealClock(), duration_s=seconds, pacing=pacing)  # type: ignore[arg-type]
     finally:
         for proc in load:
             proc.kill()
@@ -300,6 +330,14 @@ def main() -> int:
     figures["loaded_period_err_p99_ms_200hz"] = pct(r["jitter"], 99)
     figures["loaded_bare_period_err_p99_ms_200hz"] = pct(floor, 99)
     figures["loaded_watchdog_trips"] = len(r["trips"])
+    # The same beside the same two processes, with `--realtime` (SCHED_FIFO for the loop and its ZeroMQ
+    # I/O threads, the heartbeats' process as `serve --realtime`), the bare loop likewise.
+    floor = bare(200.0, min(10.0, args.loaded_seconds), competitors=2, pacing=pacing, realtime=True)
+    r = paced(200.0, args.loaded_seconds, competitors=2, pacing=pacing, world_mode=args.world, realtime=True)
+    ratio = report_paced(r, floor, f"paced 200 Hz beside 2 CPU-bound processes, --realtime, {args.loaded_seconds:g} s")
+    figures["loaded_realtime_jitter_p99_ratio_200hz"] = ratio
+    figures["loaded_realtime_period_err_p99_ms_200hz"] = pct(r["jitter"], 99)
+    figures["loaded_realtime_watchdog_trips"] = len(r["trips"])
     for speed in args.speeds:
         r = paced(200.0, 10.0, pacing=pacing, world_mode=args.world, speed=speed)
         key = f"speed{speed:g}"
