@@ -178,6 +178,7 @@ class CommandPort:
         """Handle everything already waiting on both sockets, without blocking; returns the count."""
         handled = 0
         self._link_events()
+        self._let_the_publisher_work()
         while True:
             try:
                 frames = self._router.recv_multipart(zmq.NOBLOCK, copy=False)
@@ -189,6 +190,18 @@ class CommandPort:
                                    "message (expected [identity, json])", peer=frame_peer(frames[-1]))
                 continue
             self._handle(frames[0].bytes, frames[1])
+
+    def _let_the_publisher_work(self) -> None:
+        """Let the state PUB handle what its peers sent it and the connections that closed.
+
+        libzmq does that only on the socket's own thread, when the socket is used: whatever a
+        subscriber sends a PUB (its subscriptions, and any other frame, which a PUB drops) waits in
+        that connection's pipe until then, up to RCVHWM frames of up to MAX_MESSAGE_BYTES each, and
+        a closed connection keeps its buffers. A port that did not publish (the fuzzer's) kept
+        +104 MB after 2,500 oversized frames (each closes its connection) and more with every new
+        connection; asked here each time the port is serviced (ZMQ_EVENTS runs the socket's command
+        queue without sending anything), it keeps under 1 MB (docs/security.md, Fuzzing)."""
+        self._pub.getsockopt(zmq.EVENTS)
 
     def take_commands(self) -> list[CommandRequest]:
         out, self._pending = self._pending, []

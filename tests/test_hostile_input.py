@@ -227,6 +227,51 @@ def test_ten_thousand_hostile_frames_at_the_gateway_command_port_log_a_bounded_n
         ctx.term()
 
 
+def test_frames_sent_to_the_state_publisher_are_not_kept_while_the_port_does_not_publish():
+    """A PUB drops what subscribers send it, but only when its own thread uses it: a port that
+    did not publish kept every hostile frame (up to RCVHWM per connection) and every closed
+    connection's buffers. Servicing the port must let the PUB do that work."""
+    from gateway.command_port import CommandPort, PortConfig
+    from protocols.fuzzing import _rss
+    from protocols.schema import message_types
+    from protocols.transport import STREAM_OPTIONS
+    port = CommandPort(PortConfig(command_port=0, state_port=0))
+    ctx = zmq.Context()
+    frame = b"[" * 30_000 + b"]" * 30_000  # 60 kB: 600 of them kept would be 36 MB
+    try:
+        before = _rss()
+        for _ in range(5):  # a connection each, closed after its frames
+            peer = make_socket(ctx, zmq.XSUB, STREAM_OPTIONS)
+            peer.connect(connect_url(HOST, port.state_port))
+            for _ in range(120 // 12):
+                for _ in range(12):  # below the sender's SNDHWM (16), so none is dropped before it is sent
+                    peer.send(frame)
+                quiet = time.monotonic() + 0.05
+                while time.monotonic() < quiet:
+                    port.service(0.005)
+            peer.close(0)
+        quiet = time.monotonic() + 0.2
+        while time.monotonic() < quiet:
+            port.service(0.005)
+        kept_mb = (_rss() - before) / 2 ** 20
+        assert kept_mb < 12, f"the state PUB kept {kept_mb:.1f} MB of frames sent to it"
+        # The port still publishes to a subscriber that connects afterwards.
+        sub = make_socket(ctx, zmq.SUB, STREAM_OPTIONS)
+        sub.setsockopt(zmq.SUBSCRIBE, b"gateway_state")
+        sub.connect(connect_url(HOST, port.state_port))
+        example = message_types()["gateway_state"].examples[0]
+        deadline = time.monotonic() + WAIT_S
+        while not sub.poll(0):
+            assert time.monotonic() < deadline, "no gateway_state reached a subscriber after the flood"
+            port.publish("gateway_state", example)
+            port.service(0.005)
+        assert sub.recv_multipart()[0] == b"gateway_state"
+        sub.close(0)
+    finally:
+        port.close()
+        ctx.term()
+
+
 # ---------------------------------------------------------------------------- a key speaks for one headset
 
 def pump_until(link: HeadsetLink, sims: list[HeadsetSim], events: list, cond, what: str):
