@@ -244,6 +244,9 @@ class GatewayLink:
         self._next_command_id = 1
         self.latest: Message | None = None
         self.latest_recv_ns: int | None = None
+        self.gateway_rejections: dict[str, Any] = {}
+        """What the gateway itself refused, {link: {peer: {reason: count}}}, from the latest gateway_state
+        that carried it (the gateway sends it only when it changes, and every 10 s)."""
         self._thread: threading.Thread | None = None
         self._closed = False
 
@@ -333,6 +336,8 @@ class GatewayLink:
                 continue
             if isinstance(item, GatewayState):
                 self.latest, self.latest_recv_ns = item.message, item.t_recv_ns
+                if "link_rejections" in item.message.payload:
+                    self.gateway_rejections = item.message.payload["link_rejections"]
             events.append(item)
         return events
 

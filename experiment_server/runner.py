@@ -305,7 +305,8 @@ class Runner:
 
     def link_rejections(self) -> dict[str, Any]:
         """Frames this server refused during the session, {link: {peer: {reason: count}}}, plus the
-        CURVE handshakes refused on the headset link; {} when nothing was refused."""
+        CURVE handshakes refused on the headset link, and under `gateway` what the gateway refused
+        since it started (its latest gateway_state that said); {} when nothing was refused."""
         stats = self.headset.stats()
         out: dict[str, Any] = {}
         if stats.rejected_by_peer:
@@ -315,6 +316,9 @@ class Runner:
         rejections = getattr(self.gateway, "rejections", None)
         if callable(rejections):
             out.update(rejections())
+        gateway_counts = getattr(self.gateway, "gateway_rejections", None)
+        if gateway_counts:
+            out["gateway"] = dict(gateway_counts)
         return out
 
     # -- the loop ----------------------------------------------------------------------------

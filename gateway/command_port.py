@@ -60,6 +60,12 @@ SERVER_LOOP_STALLED = "loop_stalled"
 """The heartbeat status of a server whose I/O thread is alive but whose session loop has not
 turned for longer than its stated bound (1 s): a fault of its own (``server_stalled``)."""
 
+REJECTIONS_MIN_INTERVAL_NS = 100_000_000
+"""gateway_state carries the rejection counts when they changed, at most this often (under a flood
+they change every frame; 64 peers' counts are a few kB)."""
+REJECTIONS_REFRESH_NS = 10_000_000_000
+"""...and again this often while any were counted, so a state dropped at the HWM is made good."""
+
 ZAP_DOMAIN = "comanip-gateway"
 _EXPECTED = frozenset({"hello", "heartbeat", "clock_ping", "gateway_command", "goodbye"})
 _ACK_CACHE = 256
@@ -157,6 +163,7 @@ class CommandPort:
         self._acks: OrderedDict[tuple[bytes, int], bytes] = OrderedDict()
         self.curve = keys is not None
         self.supervisor_state = "DISARMED"  # kept current by the loop, for refusals sent from here
+        self._rejections_sent: tuple[int, int] | None = None  # (total, clock ns) when gateway_state last carried them
 
     @property
     def owner(self) -> str | None:
@@ -306,12 +313,32 @@ class CommandPort:
         self._send(request.peer, data)
 
     def publish(self, type_name: str, payload: dict[str, Any]) -> None:
-        """One message on the state stream (never blocks: a slow subscriber loses old frames)."""
+        """One message on the state stream (never blocks: a slow subscriber loses old frames). A
+        gateway_state gets this port's rejection counts when they are due (`_with_rejections`)."""
+        if type_name == "gateway_state":
+            payload = self._with_rejections(payload)
         data = self._out_state.encode(type_name, payload)
         try:
             self._pub.send_multipart([type_name.encode(), data], flags=zmq.NOBLOCK)
         except zmq.Again:
             pass
+
+    def _with_rejections(self, payload: dict[str, Any]) -> dict[str, Any]:
+        """`payload` plus `link_rejections` when this port refused frames and the counts changed since
+        they were last sent (at most every REJECTIONS_MIN_INTERVAL_NS) or REJECTIONS_REFRESH_NS passed.
+        Why here: the counts stay in the gateway otherwise, and the session's records (manifest.json)
+        are written by the server, which hears the gateway only through this stream."""
+        total = self._inbox.rejected_total
+        if not total:
+            return payload
+        now = self._now()
+        if self._rejections_sent is not None:
+            sent_total, sent_ns = self._rejections_sent
+            age = now - sent_ns
+            if age < REJECTIONS_REFRESH_NS and (total == sent_total or age < REJECTIONS_MIN_INTERVAL_NS):
+                return payload
+        self._rejections_sent = (total, now)
+        return {**payload, "link_rejections": {self._inbox.link: self.rejections()}}
 
     def _reply(self, identity: bytes, type_name: str, payload: dict[str, Any]) -> None:
         self._send(identity, self._encode(type_name, payload))

@@ -272,6 +272,71 @@ def test_frames_sent_to_the_state_publisher_are_not_kept_while_the_port_does_not
         ctx.term()
 
 
+def test_gateway_state_carries_the_ports_rejection_counts_when_they_change_and_every_10_s():
+    from gateway.command_port import REJECTIONS_MIN_INTERVAL_NS, REJECTIONS_REFRESH_NS, CommandPort, PortConfig
+    from protocols.codec import decode
+    from protocols.schema import message_types
+    from protocols.transport import STREAM_OPTIONS
+    now = [1_000_000_000]
+    port = CommandPort(PortConfig(command_port=0, state_port=0), clock_ns=lambda: now[0])
+    ctx = zmq.Context()
+    raw = make_socket(ctx, zmq.DEALER, REQUEST_OPTIONS)
+    raw.connect(connect_url(HOST, port.command_port))
+    sub = make_socket(ctx, zmq.SUB, STREAM_OPTIONS)
+    sub.setsockopt(zmq.SUBSCRIBE, b"gateway_state")
+    sub.connect(connect_url(HOST, port.state_port))
+    example = message_types()["gateway_state"].examples[0]
+    marker = 0
+
+    def published() -> dict | None:
+        """Publish one state with a fresh tick and return its link_rejections (None when absent)."""
+        nonlocal marker
+        marker += 1
+        port.publish("gateway_state", {**example, "tick": marker})
+        deadline = time.monotonic() + WAIT_S
+        while True:
+            assert time.monotonic() < deadline, "the state did not arrive"
+            if sub.poll(10):
+                payload = decode(sub.recv_multipart()[1]).payload
+                if payload["tick"] == marker:
+                    return payload.get("link_rejections")
+
+    def refuse(n: int) -> None:
+        start = sum(port.rejected.values())
+        for _ in range(n):
+            raw.send(b"{not json")
+        deadline = time.monotonic() + WAIT_S
+        while sum(port.rejected.values()) < start + n:
+            assert time.monotonic() < deadline, "the frames were not counted"
+            port.service(0.005)
+
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while True:  # the subscription takes a moment to reach the PUB; nothing refused yet, nothing carried
+            assert time.monotonic() < deadline, "the subscriber never got a state"
+            port.publish("gateway_state", example)
+            if sub.poll(10):
+                assert "link_rejections" not in decode(sub.recv_multipart()[1]).payload
+                break
+        assert published() is None
+        refuse(2)
+        assert published() == {"gateway.commands": {"127.0.0.1": {"malformed": 2}}}  # changed: sent at once
+        assert published() is None  # unchanged
+        refuse(1)
+        assert published() is None  # changed, but sent less than REJECTIONS_MIN_INTERVAL_NS ago
+        now[0] += REJECTIONS_MIN_INTERVAL_NS
+        assert published() == {"gateway.commands": {"127.0.0.1": {"malformed": 3}}}
+        now[0] += REJECTIONS_REFRESH_NS - 1
+        assert published() is None
+        now[0] += 1
+        assert published() == {"gateway.commands": {"127.0.0.1": {"malformed": 3}}}  # the refresh
+    finally:
+        raw.close(0)
+        sub.close(0)
+        port.close()
+        ctx.term()
+
+
 # ---------------------------------------------------------------------------- a key speaks for one headset
 
 def pump_until(link: HeadsetLink, sims: list[HeadsetSim], events: list, cond, what: str):

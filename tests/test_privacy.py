@@ -171,6 +171,11 @@ class Session:
         raw.send(b"not json at all")  # a hostile frame: counted in the session's records
         self.until(lambda: self.link.stats().rejected_total >= 1, "the hostile frame counted")
         raw.close(0)
+        raw = __import__("zmq").Context.instance().socket(__import__("zmq").DEALER)
+        raw.connect(f"tcp://127.0.0.1:{self.gateway.command_port}")
+        raw.send(b"not json either")  # counted by the gateway, told to the server in gateway_state
+        self.until(lambda: self.runner.gateway.gateway_rejections, "the gateway's count in its state")
+        raw.close(0)
         assert self.runner.operator("end_early", {}).accepted
         self.turn()
 
@@ -224,9 +229,11 @@ def test_the_console_says_once_where_notes_are_stored(redacted):  # type: ignore
 def test_the_session_records_count_what_the_links_refused(redacted):  # type: ignore[no-untyped-def]
     manifest = json.loads((redacted.opened.folder / "manifest.json").read_text(encoding="utf-8"))
     assert manifest["link_rejections"]["headset.requests"] == {"127.0.0.1": {"malformed": 1}}
+    gateway = {"gateway.commands": {"127.0.0.1": {"malformed": 1}}}  # what the gateway refused, from its state stream
+    assert manifest["link_rejections"]["gateway"] == gateway
     assert manifest["hosts"]["experiment_server"].startswith("host-")
     (row,) = redacted.db.query("SELECT detail FROM events WHERE event = 'link_rejections'")
-    assert json.loads(row["detail"]) == {"headset.requests": {"127.0.0.1": {"malformed": 1}}}
+    assert json.loads(row["detail"]) == {"headset.requests": {"127.0.0.1": {"malformed": 1}}, "gateway": gateway}
 
 
 def test_keep_writes_the_text_everywhere(tmp_path):

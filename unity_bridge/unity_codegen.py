@@ -146,7 +146,9 @@ class _ClassWriter:
             req = ("Required.AllowNull" if nullable else "Required.Always") if prop in required else "Required.Default"
             if sub.get("description"):
                 members.append(f"{inner}/// <summary>{_xml(sub['description'])}</summary>")
-            members.append(f'{inner}[JsonProperty("{prop}", Required = {req})]')
+            # An optional property is left out when null (the schemas allow absent, not null).
+            omit = "" if prop in required else ", NullValueHandling = NullValueHandling.Ignore"
+            members.append(f'{inner}[JsonProperty("{prop}", Required = {req}{omit})]')
             members.append(f"{inner}public {cs} {_pascal(prop)} {{ get; set; }}")
             members.append("")
         for prop, sub in schema.get("properties", {}).items():

@@ -351,6 +351,10 @@ namespace Comanip.Headset.Protocol
         [JsonProperty("faults", Required = Required.Always)]
         public List<string> Faults { get; set; }
 
+        /// <summary>Optional. Frames the gateway refused since it started, {link: {peer: {reason: count}}} (peer: an address, at most 64 told apart, then "(other peers)"). Sent when the counts change (at most every 0.1 s) and again every 10 s, never while nothing was refused; the server keeps the latest in manifest.json link_rejections.gateway.</summary>
+        [JsonProperty("link_rejections", Required = Required.Default, NullValueHandling = NullValueHandling.Ignore)]
+        public Dictionary<string, Dictionary<string, Dictionary<string, long>>> LinkRejections { get; set; }
+
         /// <summary>Allowed values of <see cref="Supervisor"/>.</summary>
         public static class SupervisorValues
         {
