@@ -3,7 +3,7 @@
     .venv/bin/python bench/fuzz.py [--per-kind 2500] [--seed 14] [--json]
 
 The headset link's request ROUTER and stream XPUB and the gateway's command ROUTER and state PUB,
-bound on loopback by the real classes in this process (protocols/fuzzing.py), each get --per-kind
+bound on loopback by the real classes in this process (comanip/fuzzing.py), each get --per-kind
 frames of every kind (random bytes, truncated JSON, huge frames, wrong types, non-finite numbers,
 deep nesting, valid envelope with an invalid payload, wrong version, wrong number of parts, unknown
 types; and a tenth as many raw TCP connections that never speak ZMTP). Then a legitimate headset
@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from protocols import fuzzing  # noqa: E402
+from comanip import fuzzing  # noqa: E402
 
 LOG_LINE_GOAL = 1_000
 

@@ -164,7 +164,7 @@ def test_pneumatic_signed_command_round_trips_and_any_corruption_is_refused(pres
 # ---------------------------------------------------------------------------- every socket
 
 def test_every_socket_survives_every_kind_of_frame_and_still_serves_a_legitimate_peer():
-    from protocols import fuzzing
+    from comanip import fuzzing
     n = 500
     report = fuzzing.run(n)
     assert report.crashes == [], report.crashes

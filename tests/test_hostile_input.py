@@ -232,7 +232,7 @@ def test_frames_sent_to_the_state_publisher_are_not_kept_while_the_port_does_not
     did not publish kept every hostile frame (up to RCVHWM per connection) and every closed
     connection's buffers. Servicing the port must let the PUB do that work."""
     from gateway.command_port import CommandPort, PortConfig
-    from protocols.fuzzing import _rss
+    from comanip.fuzzing import _rss
     from protocols.schema import message_types
     from protocols.transport import STREAM_OPTIONS
     port = CommandPort(PortConfig(command_port=0, state_port=0))

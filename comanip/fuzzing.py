@@ -1,5 +1,8 @@
 """A socket fuzzer for the four sockets that listen: hostile frames of every kind, then a legitimate peer.
 
+In `comanip`, the room that wires the others together: it starts the headset link and the gateway's
+command port side by side (docs/architecture.md).
+
 The sockets are the real ones, bound on loopback in this process by the real classes: the headset
 link's request ROUTER and stream XPUB (`unity_bridge.server.HeadsetLink`) and the gateway's command
 ROUTER and state PUB (`gateway.command_port.CommandPort`). The hostile peers are raw pyzmq sockets
