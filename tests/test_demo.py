@@ -1,6 +1,7 @@
 """`comanip demo`: three real processes on loopback run one set of the paper's procedure.
 
-This is the same command `make demo` runs (with --sets 1 to keep the suite short). Its files are
+This is the same command `make demo` runs (with --sets 1, and at the session tests' --speed with
+--realtime, to keep the suite short). Its files are
 checked by their readers and by the rerun CLI, and the .rrd replayed from the MCAP has the same
 entities as the live one.
 """
@@ -17,6 +18,8 @@ import rerun.chunk as rc
 
 from experiment_server.recording.replay import mcap_to_rrd
 from experiment_server.recording.rerun_cli import run as rerun_cli
+from experiment_server.testing.stack import REALTIME
+from test_session_integration import SPEED
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,7 +30,8 @@ def entities(rrd: Path) -> set[str]:
 
 def test_demo_runs_a_set_and_its_recording_checks_out(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "comanip", "demo", "--sets", "1", "--out", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "comanip", "demo", "--sets", "1", "--out", str(out),
+                           "--speed", f"{SPEED:g}", *(["--realtime"] if REALTIME else [])],
                           capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "session folder" in proc.stdout and "comanip replay" in proc.stdout

@@ -35,10 +35,12 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "studies" / "paper.yaml"
 AUTO = ROOT / "experiment_server" / "testing" / "auto_operator.yaml"
 # The whole stack on one clock, SPEED times real time. The simulated robot costs about 1 ms of CPU
-# per 5 ms tick on this class of machine, so a busy 2-core PC holds the safety bounds (100 ms ODrive
-# watchdogs, 200 ms deadman: N times tighter in wall time) at real time only; COMANIP_TEST_SPEED
-# raises it on a faster machine. docs/performance.md has what was measured.
-SPEED = float(os.environ.get("COMANIP_TEST_SPEED", "1"))
+# per 5 ms tick on this class of machine; every safety bound (100 ms ODrive watchdogs, 200 ms
+# deadman) is N times tighter in wall time. With the gateway and the server at SCHED_FIFO
+# (--realtime, experiment_server/testing/stack.py) a busy 2-core PC holds them at 2 (the
+# fault-injection suite and bench/server_load.py, docs/performance.md); COMANIP_TEST_SPEED sets it
+# (1 where --realtime is refused and the machine is busy).
+SPEED = float(os.environ.get("COMANIP_TEST_SPEED", "2"))
 FULL_SESSION = os.environ.get("COMANIP_TEST_FULL_SESSION") == "1"  # all 16 x 8 (about 25 min at speed 1)
 PAPER_SETS = 16 if FULL_SESSION else 2
 PROCEDURE_SCALE = "0.2"  # the procedure's own waits (pauses, dwell), a study-design knob; no safety bound
