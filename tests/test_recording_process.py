@@ -191,10 +191,12 @@ def test_a_killed_recorder_keeps_every_flushed_message_and_the_loss_is_counted(t
     flushed = rec.flushed
     os.kill(rec.pid, signal.SIGKILL)
     wait(lambda: not rec.recorder_alive, "the server to see the recorder gone")
-    while rec.lost == 0:
-        feed(rec, 10, start=fed)  # what the session hands over now is counted as lost, never silently
-        fed += 10
+    handed_off = rec.handed_off
+    fed += sum(feed(rec, 400, start=fed).values())  # what the session hands over now is counted as lost,
+    rec.on_turn_end()                                # never silently queued for nobody
     rec.close()
+    assert rec.handed_off == handed_off and rec.lost >= 400
+    assert rec.handed_off + rec.lost == fed  # every message is one or the other
     db.close()
     killed = session.folder / "session.mcap"
     assert rerun_cli("mcap", "check", str(killed)).returncode != 0  # the writer died: no footer

@@ -228,6 +228,10 @@ class FolderRecorder(NullRecorder):
         """Put one frame (`messages` messages in it, 0 for a control frame) on the hand-off."""
         if self._closed and messages:
             return
+        if self._gone:  # the recorder has ended: what ZeroMQ would still queue is for nobody
+            if messages:
+                self._lose(messages)
+            return
         try:
             self._push.send(frame, flags=zmq.NOBLOCK, copy=True)
             self.handed_off += messages
