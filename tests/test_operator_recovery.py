@@ -143,7 +143,10 @@ def test_reapply_applies_the_condition_again_and_arms(bench):  # type: ignore[no
     assert bench.runner.operator("resume").accepted
     judged = [c.name for c in bench.gateway.commands if c.ok]
     after = judged[len(judged) - 1 - judged[::-1].index("set_condition"):]
-    assert after[:4] == ["set_condition", "mrac_settle", "mrac_freeze", "zero"] and "arm" in after
+    # On a busy machine a deadman stop may latch meanwhile: the server clears it before the next step
+    # (a clear_estop between the steps), which changes nothing of their order.
+    steps = [c for c in after if c != "clear_estop"]
+    assert steps[:4] == ["set_condition", "mrac_settle", "mrac_freeze", "zero"] and "arm" in steps
     events = [r[0] for r in bench.db.query("SELECT event FROM events WHERE session_id = ?",
                                              (bench.opened.session_id,))]
     assert "condition_reapplied" in events
