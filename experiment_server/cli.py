@@ -99,8 +99,9 @@ def _serve_options(p: argparse.ArgumentParser, *, session_positional: bool) -> N
                         "headset-sim given the same --speed (every wait, rate and timeout scales alike)")
     p.add_argument("--script", type=Path, help="run non-interactively, driven by this operator script")
     p.add_argument("--realtime", action="store_true",
-                   help="ask for SCHED_FIFO for the session loop and the gateway link's heartbeat thread (below "
-                        "the gateway's own loop), so other programs on a busy PC cannot delay them; says what it got")
+                   help="ask for SCHED_FIFO for every thread of the server (the session loop 60, the gateway "
+                        "link's heartbeats and ZeroMQ I/O 70; below the gateway's own loop), so other programs on "
+                        "a busy PC cannot delay them; says what it got (docs/running-a-study.md)")
     p.add_argument("--host", default="127.0.0.1", type=bind_host_option(),
                    help="where the headset link binds: an address, a host name, an interface name or * "
                         "(default 127.0.0.1; off loopback needs --keys-dir)")

@@ -7,8 +7,9 @@ still holds; docs/gateway.md, docs/running-a-study.md):
   calling thread on Linux; needs CAP_SYS_NICE or an RLIMIT_RTPRIO, else EPERM): its wake-ups then
   pre-empt every ordinary process on its core instead of waiting for the fair scheduler. With
   ``inherit=False`` the policy carries ``SCHED_RESET_ON_FORK``, so threads and processes it starts
-  later (a console thread, the recorder process) stay ordinary: only the thread that asked is
-  real-time.
+  later stay ordinary: only the thread that asked is real-time (the server's heartbeat thread).
+  With ``inherit=True`` they inherit it (`serve` asks so before it starts any, so that no thread
+  holding the GIL waits behind ordinary programs).
 * ``mlockall(MCL_CURRENT | MCL_FUTURE)`` through libc (needs CAP_IPC_LOCK or a large enough
   RLIMIT_MEMLOCK): no page is paged out and faulted back in mid-tick. Process-wide, optional.
 
@@ -25,7 +26,8 @@ import errno
 import os
 from dataclasses import dataclass
 
-__all__ = ["DEFAULT_PRIORITY", "SERVER_LINK_PRIORITY", "SERVER_LOOP_PRIORITY", "RealtimeResult", "request_realtime"]
+__all__ = ["DEFAULT_PRIORITY", "SERVER_LINK_PRIORITY", "SERVER_LOOP_PRIORITY", "RealtimeResult", "request_realtime",
+           "zmq_io_threads"]
 
 DEFAULT_PRIORITY = 80  # the gateway's loop; below the kernel's threaded IRQ handlers (50..99 common; 99 watchdog)
 SERVER_LINK_PRIORITY = 70  # the server's gateway-link I/O thread: the deadman heartbeats
