@@ -53,7 +53,8 @@ ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "studies" / "paper.yaml"
 OPERATOR_SCRIPT = Path(__file__).with_name("auto_operator.yaml")
 THINK_S = 10.0  # simulated seconds a participant takes to answer a survey or a TLX
-DEFAULT_SPEED = 2.0  # the deadman's 200 ms is 100 ms of wall time; at 4 the simulated robot overran half its ticks on a busy 2-core machine
+DEFAULT_SPEED = 2.0  # the deadman's 200 ms is 100 ms of wall time (at 4 the simulated robot overran half its
+# ticks on a busy 2-core machine)
 DEFAULT_SETS = 1  # one set of the paper's 8 tasks has every phase (its condition is applied after the familiarization)
 DEFAULT_TIME_SCALE = 0.2  # the procedure's own waits (countdown, settling, dwell) shortened, as the other session tests do
 POLL_S = 0.01  # how often the study database is looked at
