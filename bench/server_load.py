@@ -1,6 +1,7 @@
 """The experiment server under load: a 2-set session through the real gateway while CPU hogs compete.
 
-Run: .venv/bin/python bench/server_load.py [--json FILE] [--speed N] [--sets 2] [--hogs 2]
+Run: .venv/bin/python bench/server_load.py [--json FILE] [--speed N] [--sets 2] [--hogs 2] [--realtime]
+     [--no-baseline]
 
 It starts `--hogs` CPU-bound processes (a busy loop each, at normal priority), then `comanip demo`
 (`comanip gateway --sim`, `comanip serve` with the automatic operator script and the recorder,
@@ -20,6 +21,10 @@ stops the hogs when the session is over. From the session folder and the gateway
 - `completed_trials` of `planned_trials`, and the recorder's hand-off counts (manifest `recording`);
   `finished` is false when the session was stopped at `--timeout-s` (the figures are then of the
   part that ran).
+
+Baseline, in the same run unless `--no-baseline`: the same session first without the hogs; the
+figures gain `baseline` and the ratios `ratio_turn_ms_p99` and `ratio_heartbeat_gap_ms_p99`
+(loaded over baseline: what the competition cost).
 
 Goal on the 2-core build machine: turn p99 <= 20 ms, max <= 150 ms, 0 deadman trips, 0 spurious
 stops, every trial completed (docs/performance.md, Server).
@@ -100,9 +105,9 @@ def granted(logs: Path) -> list[str]:
     return lines
 
 
-def measure(args: argparse.Namespace, out: Path) -> dict[str, object]:
+def measure(args: argparse.Namespace, out: Path, hogs_n: int) -> dict[str, object]:
     env = {**os.environ, "TELEMETRY_ENABLED": "false", "PYTHONUNBUFFERED": "1"}
-    hogs = start_hogs(args.hogs)
+    hogs = start_hogs(hogs_n)
     t0 = time.monotonic()
     finished = True
     try:
@@ -136,7 +141,7 @@ def measure(args: argparse.Namespace, out: Path) -> dict[str, object]:
     planned_trials = sum(len(s["tasks"]) for s in json.loads(planned)["sets"])
     speed = float(args.speed)
     return {
-        "finished": finished and demo.returncode == 0, "speed": speed, "sets": args.sets, "hogs": args.hogs,
+        "finished": finished and demo.returncode == 0, "speed": speed, "sets": args.sets, "hogs": hogs_n,
         "realtime": granted(out / "logs") if args.realtime else "not asked",
         "wall_s": round(wall_s, 1),
         "load_average_end": round(os.getloadavg()[0], 2),
@@ -162,13 +167,22 @@ def main() -> int:
                     help="run the gateway and the server with --realtime (SCHED_FIFO; the hogs stay ordinary)")
     ap.add_argument("--timeout-s", type=float, default=900.0,
                     help="stop the session (as Ctrl-C would) after this long and report what it did (default 900)")
-    ap.add_argument("--out", type=Path, help="keep the demo's folder here (default: a temporary folder)")
+    ap.add_argument("--out", type=Path, help="keep the demo's folders here (default: a temporary folder)")
+    ap.add_argument("--no-baseline", action="store_true",
+                    help="skip the baseline: the same session first without the hogs (for the ratios)")
     args = ap.parse_args()
-    if args.out is not None:
-        result = measure(args, args.out.resolve())
-    else:
-        with tempfile.TemporaryDirectory() as tmp:
-            result = measure(args, Path(tmp) / "run")
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.out.resolve() if args.out is not None else Path(tmp)
+        base = None if args.no_baseline or args.hogs == 0 else measure(args, root / "baseline", 0)
+        result = measure(args, root / "loaded", args.hogs)
+    if base is not None:
+        # The loaded run against the same session without the hogs, in this run: what the competition cost.
+        result["baseline"] = {k: base[k] for k in ("turn_ms_p50", "turn_ms_p99", "turn_ms_max", "deadman_trips",
+                                                   "spurious_stops", "heartbeat_gap_ms_p99", "completed_trials",
+                                                   "wall_s", "finished")}
+        result["ratio_turn_ms_p99"] = round(result["turn_ms_p99"] / max(base["turn_ms_p99"], 1e-6), 2)
+        result["ratio_heartbeat_gap_ms_p99"] = round(result["heartbeat_gap_ms_p99"] /
+                                                     max(base["heartbeat_gap_ms_p99"], 1e-6), 2)
     text = json.dumps(result, indent=1)
     print(text)
     if args.json is not None:
