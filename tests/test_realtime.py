@@ -90,7 +90,7 @@ def test_serve_realtime_makes_the_heartbeat_thread_real_time_not_the_caller():
 
 
 def test_the_recorder_started_by_a_real_time_server_sets_itself_back_to_ordinary():
-    code = ("import os, sys; {fix}print(os.sched_getscheduler(0))")
+    code = "import os; {fix}print(os.sched_getscheduler(0))"
     fix = "from experiment_server.recording.worker import _ordinary; _ordinary(); "
 
     def ask() -> dict:
