@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 
@@ -67,8 +68,13 @@ def test_serve_realtime_makes_the_heartbeat_thread_real_time_not_the_caller():
 
     probe = request_realtime(1, lock_memory=False, inherit=False)  # may we at all? (undone below)
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    before = len(zmq_io_threads())  # other contexts of this process (earlier tests) have theirs
     link = GatewayLink("127.0.0.1", 1, 2, realtime=True)  # nothing listens: the thread still runs
     try:
+        # libzmq starts its I/O thread with the first socket and the thread names itself a moment
+        # later (serve starts the link well after making it); a hang guard is the test's timeout.
+        while len(zmq_io_threads()) <= before:
+            time.sleep(0.001)
         granted = link.start()  # returns once the I/O thread has asked
         assert granted is not None and granted.fifo == probe.fifo and link.start() is granted
         assert "gateway link heartbeats: SCHED_FIFO" in granted.line()
