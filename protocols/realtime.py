@@ -79,7 +79,8 @@ def request_realtime(priority: int = DEFAULT_PRIORITY, *, lock_memory: bool = Tr
                      who: str = "", zmq_io: bool = False) -> RealtimeResult:
     """Make the calling thread SCHED_FIFO at `priority` (and lock memory); never raises.
 
-    `zmq_io`: the ZeroMQ I/O threads that exist now get the same priority. Every message the
+    `zmq_io`: the ZeroMQ I/O threads that exist now get the same priority (a context's thread starts
+    with its first socket and names itself a moment later: ask after the sockets are made). Every message the
     thread sends or reads passes through them, so a real-time thread behind ordinary I/O threads
     is delayed as much as an ordinary one (bench/server_load.py found deadman trips so). Asked
     thread by thread from here, not through libzmq's THREAD_SCHED_POLICY, which aborts the
