@@ -186,8 +186,19 @@ def wheel_velocity(frame: CanFrame) -> float | None:
 
 # -- the goal the simulated participant sees -----------------------------------------------
 
+GOAL_SILENT_S = 3.0
+"""A live server's stream carries task_goal at least once a second (its cache refresh); silent for
+this long (simulated s), the server is gone and the simulated participant sees no goal."""
+
+
 class GoalSubscriber:
-    """SUB to the experiment server's headset stream, keeping the newest ``task_goal``."""
+    """SUB to the experiment server's headset stream, keeping the newest ``task_goal``.
+
+    When the stream falls silent (the server was killed) the goal goes away, as a headset's goal
+    would: a participant who kept pushing toward the last goal while the robot is stopped would
+    turn the idle steering modules past their range (found by the fault-injection suite: after a
+    server kill mid-task the base could not be armed again, "unwind it by hand first").
+    """
 
     def __init__(self, url: str, *, ctx: zmq.Context | None = None) -> None:
         self._own_ctx = ctx is None
@@ -198,18 +209,22 @@ class GoalSubscriber:
         self._inbox = Inbox("sim.goal", expected=frozenset({"task_goal"}))
         self.goal: Pose | None = None
         self.task: str | None = None
+        self._heard_ns: int | None = None
 
     def __call__(self, now_ns: int) -> Pose | None:
         while True:
             try:
                 _topic, data = self._sock.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
+                if self._heard_ns is not None and now_ns - self._heard_ns > GOAL_SILENT_S * 1e9:
+                    self.goal = None
                 return self.goal
             except ValueError:
                 continue
             msg = self._inbox.accept(data, peer="headset-stream")
             if msg is None:
                 continue
+            self._heard_ns = now_ns
             goal = msg.payload["goal"]
             self.task = msg.payload["task"]
             if goal is None:
