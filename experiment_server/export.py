@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 from experiment_server.db import StudyDb
-from experiment_server.privacy import Redactor, session_redactors
+from experiment_server.privacy import session_redactors
 
 __all__ = ["TABLES", "export_tables"]
 
@@ -67,19 +66,6 @@ def _write(path: Path, columns: Sequence[str], rows: Iterable[Sequence[Any]]) ->
         os.fsync(f.fileno())
     os.replace(tmp, path)
     return n
-
-
-def _args(redactor: Redactor, args: str | None) -> str | None:
-    """operator_actions.args: the typed arguments redacted whole, the others where they quote one."""
-    if not redactor.active or not args:
-        return args
-    try:
-        obj = json.loads(args)
-    except ValueError:
-        return redactor.text(args)
-    if not isinstance(obj, dict):
-        return redactor.json_text(args)
-    return json.dumps(redactor.args(obj), sort_keys=True, separators=(",", ":"))
 
 
 def export_tables(db: StudyDb, out_dir: Path, session_ids: Sequence[str] | None = None) -> dict[str, int]:
@@ -130,5 +116,5 @@ def export_tables(db: StudyDb, out_dir: Path, session_ids: Sequence[str] | None 
                    WHERE a.session_id IN ({ids}) ORDER BY a.action_id""")
     counts["operator_actions.csv"] = _write(out_dir / "operator_actions.csv", ACTION_COLUMNS, (
         [r["participant_id"], r["session_id"], r["action_id"], r["t_ns"], r["utc"], r["action"],
-         _args(redactors[r["session_id"]], r["args"]), bool(r["ok"]), text(r, r["reason"])] for r in actions))
+         redactors[r["session_id"]].json_text(r["args"], action_args=True), bool(r["ok"]), text(r, r["reason"])] for r in actions))
     return counts

@@ -97,15 +97,17 @@ class Redactor:
         return {k: REDACTED if k in FREE_TEXT_ARGS and isinstance(v, str) and v.strip() else self.value(v)
                 for k, v in args.items()}
 
-    def json_text(self, text: str | None) -> str | None:
-        """A JSON column (events.detail, operator_actions.args) redacted as its values, then written again."""
+    def json_text(self, text: str | None, *, action_args: bool = False) -> str | None:
+        """A JSON column (events.detail, operator_actions.args) redacted as its values, then written
+        again; `action_args`: an object of operator action arguments (its typed ones redacted whole)."""
         if not self.active or not text:
             return text
         try:
             obj = json.loads(text)
         except ValueError:
             return self.text(text)
-        return json.dumps(self.value(obj), sort_keys=True, separators=(",", ":"))
+        out = self.args(obj) if action_args and isinstance(obj, dict) else self.value(obj)
+        return json.dumps(out, sort_keys=True, separators=(",", ":"))
 
 
 def operator_texts(db: StudyDb, session_ids: Sequence[str]) -> list[str]:
