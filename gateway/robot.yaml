@@ -44,6 +44,9 @@ odrive:
     vel_ramp_rate: 4.0         # turn/s^2 (controller.config.vel_ramp_rate): 2.1 m/s^2 at the wheel
     accel_limit: 50.0          # turn/s^2, how fast a PASSTHROUGH step is followed
     pos_gain: 20.0             # (turn/s)/turn (controller.config.pos_gain)
+    wheel_coast_decel: 4.0     # turn/s^2 a disarmed hub wheel slows at: it rolls out
+    steer_coast_decel: 200.0   # turn/s^2 a disarmed castor motor slows at (gearbox friction): from
+                               # steer_rate_max (10 motor turn/s) it stops within 0.25 turn = 4.5 deg of steering
 
 # Module geometry and gearing, built into gateway.config.SwerveGeometry (kinematics).
 swerve:

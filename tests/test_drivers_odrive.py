@@ -6,6 +6,7 @@ generous timeout, and the assertions are about behaviour.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -408,6 +409,44 @@ def test_sim_lockstep_ramp_is_exact() -> None:
         estimates = [oc.decode_reply(from_message(m)) for m in sniffer.frames if m.arbitration_id == 0x009]
         assert len(estimates) == 11  # at t = 0, 10, …, 100 ms: the 10 ms default rate
         assert estimates[-1].vel_estimate == pytest.approx(0.4, abs=1e-6)
+    finally:
+        sim.stop()
+        sniffer.close()
+
+
+def test_sim_disarmed_axis_coasts_at_its_own_rate() -> None:
+    """Estop mid-turn: a castor motor behind its gearbox stops within a few degrees of steering, a hub
+    wheel rolls out. (Coasting every axis at the wheel's rate once swung an unwinding steering module
+    3.9 rad past its range after a server kill, and the base could never be armed again.)"""
+    hw = parse_hardware_config(yaml.safe_load(DEFAULT_PATH.read_text()), DEFAULT_PATH)
+    wheel = next(a for a in hw.odrive.axes if a.role == "wheel")
+    steer = next(a for a in hw.odrive.axes if a.role == "steer")
+    t = [10**9]
+    channel = f"test-coast-{uuid.uuid4().hex[:8]}"
+    sim = OdriveSimulator.from_config(dataclasses.replace(hw.odrive, watchdog_timeout_s=None), channel, clock=lambda: t[0])
+    sniffer = Sniffer(channel)
+    sim.start(threaded=False)
+    try:
+        for axis in (wheel, steer):
+            for command in (oc.SetControllerMode(ControlMode.VELOCITY_CONTROL, InputMode.PASSTHROUGH),
+                            oc.SetInputVel(2.0 if axis is wheel else 10.0),
+                            oc.SetAxisState(AxisState.CLOSED_LOOP_CONTROL)):
+                sniffer.bus.send(to_message(oc.encode(axis.node_id, command)))
+        for _ in range(500):  # 0.5 s at 1 ms: both at speed
+            t[0] += 1_000_000
+            sim.step_to(t[0])
+        assert sim.axis(wheel.node_id).vel == pytest.approx(2.0) and sim.axis(steer.node_id).vel == pytest.approx(10.0)
+        start = {a.node_id: sim.axis(a.node_id).pos for a in (wheel, steer)}
+        for axis in (wheel, steer):
+            sniffer.bus.send(to_message(oc.encode(axis.node_id, oc.Estop())))
+        for _ in range(3000):
+            t[0] += 1_000_000
+            sim.step_to(t[0])
+        travel = {n: sim.axis(n).pos - p for n, p in start.items()}
+        steer_turns = travel[steer.node_id] / 20.0  # steer_gear_ratio: motor turns per steering turn
+        assert sim.axis(steer.node_id).state is AxisState.IDLE and sim.axis(steer.node_id).vel == 0.0
+        assert 0.0 < steer_turns * 360.0 < 5.0  # 10²/(2·200) = 0.25 motor turn = 4.5° of steering
+        assert travel[wheel.node_id] == pytest.approx(2.0**2 / (2 * 4.0), rel=0.02)  # rolls out at 4 turn/s²
     finally:
         sim.stop()
         sniffer.close()

@@ -155,6 +155,8 @@ class OdriveSimConfig:
     vel_ramp_rate: float = 4.0  # turn/s², controller.config.vel_ramp_rate
     accel_limit: float = 50.0  # turn/s², how fast a PASSTHROUGH velocity step is followed
     pos_gain: float = 20.0  # (turn/s)/turn, controller.config.pos_gain
+    wheel_coast_decel: float = 4.0  # turn/s² a disarmed hub wheel slows at (it rolls out)
+    steer_coast_decel: float = 200.0  # turn/s² a disarmed castor motor slows at (20:1 gearbox friction)
 
 
 @dataclass(frozen=True)
@@ -250,6 +252,8 @@ def _odrive(s: _Section) -> OdriveConfig:
         vel_ramp_rate=sim.number("vel_ramp_rate", 4.0, positive=True),
         accel_limit=sim.number("accel_limit", 50.0, positive=True),
         pos_gain=sim.number("pos_gain", 20.0, positive=True),
+        wheel_coast_decel=sim.number("wheel_coast_decel", 4.0, positive=True),
+        steer_coast_decel=sim.number("steer_coast_decel", 200.0, positive=True),
     )
     sim.done()
     cfg = OdriveConfig(

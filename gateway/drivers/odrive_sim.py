@@ -17,7 +17,9 @@ firmware (reference §1, ``can_simple.cpp``, ``axis.cpp``):
 * trips ``AXIS_ERROR_WATCHDOG_TIMER_EXPIRED`` when no frame arrived for
   ``watchdog_timeout`` — in any state, as the firmware's check runs every
   control cycle — and feeds the watchdog on entering closed loop;
-* on any axis error leaves closed loop (motor disarmed, the wheel coasts down);
+* on any axis error leaves closed loop (motor disarmed): the axis coasts down at its
+  ``coast_decel`` — a direct-drive hub wheel rolls out, a castor motor behind its
+  20:1 gearbox stops within a few degrees of steering (its friction);
 * Estop latches ``ESTOP_REQUESTED``; Clear_Errors clears the whole board (both
   axes) from 0.5.2, one axis in 0.5.1; closed loop is refused while errors stand;
 * on entering closed loop in position mode sets input_pos to the current
@@ -37,7 +39,7 @@ import queue
 import struct
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import can
@@ -156,6 +158,7 @@ class _Node:
     input_torque: float = 0.0
     input_pos: float = 0.0
     vel_limit: float = 2.0  # controller.config.vel_limit default [turn/s]
+    coast_decel: float = 4.0  # turn/s² while disarmed (friction)
     current_limit: float = 10.0
     pos: float = 0.0
     vel: float = 0.0
@@ -178,6 +181,8 @@ class OdriveSimulator(SimulatedDevice):
 
     ``nodes`` are ``(node_id, board)`` or ``(node_id, board, vel_limit)``; without a
     limit an axis has the firmware default of 2 turn/s until Set_Limits arrives.
+    ``coast_decel`` maps a node to how fast it slows while disarmed (turn/s²); a node
+    not in it coasts at ``vel_ramp_rate``.
     """
 
     def __init__(
@@ -192,6 +197,7 @@ class OdriveSimulator(SimulatedDevice):
         vel_ramp_rate: float = 4.0,
         accel_limit: float = 50.0,
         pos_gain: float = 20.0,
+        coast_decel: Mapping[int, float] | None = None,
         clock: Clock = time.monotonic_ns,
     ) -> None:
         self.channel = channel
@@ -208,6 +214,7 @@ class OdriveSimulator(SimulatedDevice):
             node = _Node(spec[0], spec[1])
             if len(spec) > 2:
                 node.vel_limit = spec[2]  # as set over USB (controller.config.vel_limit)
+            node.coast_decel = (coast_decel or {}).get(node.node_id, vel_ramp_rate)
             self._nodes[node.node_id] = node
         self._lock = threading.Lock()
         super().__init__()
@@ -230,6 +237,8 @@ class OdriveSimulator(SimulatedDevice):
             vel_ramp_rate=config.sim.vel_ramp_rate,
             accel_limit=config.sim.accel_limit,
             pos_gain=config.sim.pos_gain,
+            coast_decel={a.node_id: config.sim.steer_coast_decel if a.role == "steer" else config.sim.wheel_coast_decel
+                         for a in config.axes},
             **kwargs,
         )
 
@@ -383,7 +392,7 @@ class OdriveSimulator(SimulatedDevice):
         idle, closed_loop = AxisState.IDLE, AxisState.CLOSED_LOOP_CONTROL
         for node in self._nodes.values():
             if not node.powered:
-                node.vel = _toward(node.vel, 0.0, ramp_step)
+                node.vel = _toward(node.vel, 0.0, node.coast_decel * dt)
                 node.pos += node.vel * dt
                 continue
             if watchdog_ns is not None and now - node.last_feed_ns > watchdog_ns:
@@ -400,8 +409,8 @@ class OdriveSimulator(SimulatedDevice):
                 else:
                     step = accel_step
                 node.vel = _toward(node.vel, target, step)
-            else:  # disarmed: the wheel coasts down
-                node.vel = _toward(node.vel, 0.0, ramp_step)
+            else:  # disarmed: the axis coasts down
+                node.vel = _toward(node.vel, 0.0, node.coast_decel * dt)
             node.pos += node.vel * dt
 
     def _target_velocity(self, node: _Node) -> float:

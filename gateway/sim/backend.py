@@ -195,9 +195,7 @@ class GoalSubscriber:
     """SUB to the experiment server's headset stream, keeping the newest ``task_goal``.
 
     When the stream falls silent (the server was killed) the goal goes away, as a headset's goal
-    would: a participant who kept pushing toward the last goal while the robot is stopped would
-    turn the idle steering modules past their range (found by the fault-injection suite: after a
-    server kill mid-task the base could not be armed again, "unwind it by hand first").
+    would, and the participant holds still instead of pushing on against a stopped robot.
     """
 
     def __init__(self, url: str, *, ctx: zmq.Context | None = None) -> None:
