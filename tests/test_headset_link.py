@@ -372,6 +372,43 @@ def test_hello_on_a_new_connection_reports_the_old_one_dropped_first(link, sim):
         again.close(goodbye=False)
 
 
+def test_hello_again_on_the_same_connection_after_speaking_is_a_rejoin_and_a_retry_is_not(link):
+    """A headset that gave the link up (the server was silent) says hello on its old connection:
+    the session must hear HeadsetRejoined to send it again what is pending. A hello repeated
+    before the headset said anything else is a retry of the welcome, not a rejoin."""
+    ctx = zmq.Context()
+    dealer = raw_dealer(ctx, link)
+    enc = Encoder()
+    pump = Pump(link)
+    hello = {"client_id": "headset-raw", "role": "headset", "min_version": PROTOCOL_VERSION,
+             "max_version": PROTOCOL_VERSION, "software": "test"}
+
+    def welcome() -> dict:
+        while True:
+            reply = recv_json(dealer, pump)
+            if reply["type"] == "welcome":
+                return reply
+
+    try:
+        dealer.send(enc.encode("hello", hello))
+        dealer.send(enc.encode("hello", hello))  # retry: nothing said since
+        assert welcome()["payload"]["accepted"] and welcome()["payload"]["accepted"]
+        pump.until(lambda: link.is_live("headset-raw"), "welcomed")
+        assert [type(e).__name__ for e in pump.events if not isinstance(e, ClockEstimated)] == ["HeadsetConnected"]
+        for _ in range(3):
+            dealer.send(enc.encode("heartbeat", {"client_id": "headset-raw", "status": "ok"}))
+            dealer.send(enc.encode("hello", hello))
+            assert welcome()["payload"]["accepted"]
+        pump.until(lambda: sum(isinstance(e, HeadsetRejoined) for e in pump.events) == 3, "three rejoins")
+        kinds = [(type(e).__name__, getattr(e, "reason", None)) for e in pump.events
+                 if isinstance(e, (HeadsetConnected, HeadsetDropped, HeadsetRejoined))]
+        assert kinds == [("HeadsetConnected", None)] + [("HeadsetDropped", "hello_again"), ("HeadsetRejoined", None)] * 3
+        assert link.is_live("headset-raw")
+    finally:
+        dealer.close(0)
+        ctx.term()
+
+
 def test_silent_app_is_dropped_by_heartbeat_timeout_and_comes_back_by_itself(link, sim):
     pump = Pump(link, sim)
     pump.event(HeadsetConnected, "headset-1")

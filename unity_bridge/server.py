@@ -19,7 +19,9 @@ the CURVE authenticator. `HeadsetLink` is not thread-safe: call it from one thre
 Presence: a headset is connected once welcomed; it is dropped when its connection closes
 (socket monitor DISCONNECTED, which ZMTP heartbeats make happen within ~0.8 s of a freeze
 or an unplugged cable), when it is silent for heartbeat_timeout_ms (the app hung while its
-socket lives), or when it says goodbye. A later hello from the same client_id is a rejoin.
+socket lives), or when it says goodbye. A later hello from the same client_id is a rejoin, and so
+is a hello on the same connection once the headset has sent anything after its welcome (it thought
+the link lost); a hello repeated before that is a retry and only gets the welcome again.
 """
 
 from __future__ import annotations
@@ -86,7 +88,8 @@ class HeadsetConnected:
 @dataclass(frozen=True, slots=True)
 class HeadsetDropped:
     """A welcomed headset is gone: reason is disconnected, heartbeat_timeout, goodbye, reconnected
-    (a new connection said hello first) or replaced (its connection took another client_id)."""
+    (a new connection said hello first), hello_again (it said hello again on its connection after
+    speaking there: it had given the link up) or replaced (its connection took another client_id)."""
 
     client_id: str
     reason: str
@@ -184,6 +187,8 @@ class _Client:
     next_ping_id: int = 0
     estimate: ClockEstimate | None = None
     round: int = 0
+    spoke_since_welcome: bool = False
+    """It sent something after its welcome: a hello from it now is a rejoin, not a retry."""
 
 
 Tap = Callable[[str, str, Message], None]
@@ -440,6 +445,7 @@ class HeadsetLink:
                                                             "ok": False, "reason": NOT_WELCOMED})
             return
         client.last_seen_ns = t_recv_ns
+        client.spoke_since_welcome = True
         if client.last_seq is not None and msg.seq > client.last_seq + 1:
             client.seq_gaps += msg.seq - client.last_seq - 1
         client.last_seq = msg.seq
@@ -471,11 +477,16 @@ class HeadsetLink:
             events.append(HeadsetRefused(cid, reason))
             return
         old = self._clients.get(cid)
-        if old is not None and old.live and old.identity == identity:
-            old.last_seen_ns = now  # a repeated hello (client retry): answer again, nothing new happened
+        if old is not None and old.live and old.identity == identity and not old.spoke_since_welcome:
+            old.last_seen_ns = now  # hello repeated before its welcome arrived (a retry): answer again
             self._send_client(old, "welcome", self._welcome(True, version, ""))
             return
-        if old is not None and old.live:
+        if old is not None and old.live and old.identity == identity:
+            # Hello again on the same connection after it had spoken: the headset believed the link
+            # lost (the server was silent) and starts over, so the session must send it again what
+            # is pending. Report the drop first, as for any rejoin.
+            self._drop(old, "hello_again", events)
+        elif old is not None and old.live:
             # Back on a new connection before the old one's loss was noticed: report the drop
             # first, so every HeadsetRejoined follows a HeadsetDropped.
             self._drop(old, "reconnected", events)
