@@ -216,6 +216,9 @@ class _Idle:
     def publish_state(self) -> None:
         pass
 
+    def pollables(self) -> tuple:
+        return ()
+
 
 def bare(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = Pacing(),
          realtime: bool = False) -> np.ndarray:

@@ -51,6 +51,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", action="store_true",
                         help="run the gateway and the server with --realtime (SCHED_FIFO where the system grants it)")
     parser.add_argument("--keep", action="store_true", help="keep an existing --out folder (default: start afresh)")
+    parser.add_argument("--headset", choices=("sim", "external"), default="sim",
+                        help="sim: the bundled headset simulator answers; external: print the headset link's two "
+                             "addresses and wait for your own headset app to say hello (default: sim)")
 
 
 def _free_ports(n: int) -> list[int]:
@@ -99,12 +102,13 @@ class Progress:
         self.ctx = zmq.Context.instance()
         self.sub = self.ctx.socket(zmq.SUB)
         self.sub.setsockopt(zmq.LINGER, 0)
-        for topic in (b"session_state", b"task_goal"):
+        for topic in (b"session_state", b"task_goal", b"clock_offset"):
             self.sub.setsockopt(zmq.SUBSCRIBE, topic)
         self.sub.connect(f"tcp://127.0.0.1:{port}")
         self.inbox = Inbox("demo.progress")
         self.last: tuple | None = None
         self.ended = False
+        self.headsets: list[str] = []  # peers whose clock the server synced: headsets it welcomed
         self.t0 = time.monotonic()
 
     def poll(self, timeout_ms: int = 200) -> None:
@@ -116,6 +120,8 @@ class Progress:
             except zmq.Again:
                 return
             msg = self.inbox.accept(frames[-1], "server")
+            if msg is not None and msg.type == "clock_offset" and msg.payload["peer"] not in ("gateway", *self.headsets):
+                self.headsets.append(msg.payload["peer"])
             if msg is None or msg.type != "session_state":
                 continue
             p = msg.payload
@@ -201,14 +207,29 @@ def run(args: argparse.Namespace) -> int:
     if args.realtime:
         serve_argv.append("--realtime")
     start("server", _comanip(*serve_argv))
-    start("headset", _comanip("headset-sim", "--connect", f"127.0.0.1:{stream_port}", "--request-port",
-                              str(request_port), "--seed", str(args.seed), "--until-ended", "--speed", f"{speed:g}"))
+    external = args.headset == "external"
+    if external:  # an app developer's build joins; the session waits at its first prompt until it answers
+        print(f"headset stream: tcp://127.0.0.1:{stream_port}")
+        print(f"headset requests: tcp://127.0.0.1:{request_port}", flush=True)
+        print("comanip demo: waiting for a headset to say hello (docs/protocol.md, 'Writing a headset client')",
+              flush=True)
+    else:
+        start("headset", _comanip("headset-sim", "--connect", f"127.0.0.1:{stream_port}", "--request-port",
+                                  str(request_port), "--seed", str(args.seed), "--until-ended", "--speed", f"{speed:g}"))
     progress = Progress(stream_port)
     code = 0
+    greeted = not external
     try:
         while procs["server"].poll() is None:
             progress.poll()
+            if not greeted:
+                if progress.headsets:
+                    greeted = True
+                    print(f"comanip demo: {progress.headsets[0]} said hello and answers clock pings; the session runs",
+                          flush=True)
             for name in ("gateway", "headset"):
+                if name not in procs:
+                    continue
                 if procs[name].poll() is not None and not progress.ended:
                     print(f"comanip demo: the {name} process stopped early (exit {procs[name].returncode}); "
                           f"see {logs / (name + '.log')}", file=sys.stderr)
@@ -222,7 +243,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         progress.close()
         _stop(procs["server"])
-        _stop(procs["headset"])
+        if "headset" in procs:
+            _stop(procs["headset"])
         _stop(procs["gateway"], signal.SIGINT)
         for t, *files in threads:
             t.join(timeout=5)

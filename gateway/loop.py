@@ -30,7 +30,7 @@ import gc
 import logging
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -282,6 +282,16 @@ class GatewayLoop:
         for text in faults:
             self._log.warning("connect: %s", text)
         return faults
+
+    def pollables(self) -> tuple[Pollable, ...]:
+        """Every connected device's descriptors, for the runner's poller."""
+        out: list[Pollable] = []
+        for dev in self.devices.all():
+            try:
+                out += dev.pollables()
+            except Exception as exc:  # a device without a descriptor is still read at every tick
+                self._log.warning("pollables of %s: %s", type(dev).__name__, exc)
+        return tuple(out)
 
     def close(self) -> None:
         """Stop the base, then release every device (safe twice)."""
@@ -785,10 +795,24 @@ class Pacer:
         for sock in self._port_sockets:
             self._poller.register(sock, zmq.POLLIN)
         self._pumps: dict[int, Callable[[], None]] = {}
+        self.watch(pollables)
+
+    def watch(self, pollables: Iterable[Pollable]) -> tuple[int, ...]:
+        """Serve these descriptors in every wait from now on; returns them for ``unwatch``."""
+        fds = []
         for p in pollables:
             fd = p.fileno()
-            self._pumps[fd] = p.pump
-            self._poller.register(fd, zmq.POLLIN)
+            if fd not in self._pumps:
+                self._pumps[fd] = p.pump
+                self._poller.register(fd, zmq.POLLIN)
+                fds.append(fd)
+        return tuple(fds)
+
+    def unwatch(self, fds: Iterable[int]) -> None:
+        """Stop serving these descriptors (before their devices close them)."""
+        for fd in fds:
+            if self._pumps.pop(fd, None) is not None:
+                self._poller.unregister(fd)
 
     def wall_left_s(self, t_ns: int) -> float:
         if not self._clock.paced:
@@ -833,7 +857,10 @@ class Pacer:
             else:
                 pump = self._pumps.get(item)
                 if pump is not None:
-                    pump()
+                    try:
+                        pump()
+                    except Exception as exc:  # the tick's own read meets it again and reports it as a fault
+                        log.debug("pump of fd %s raised %s: %s", item, type(exc).__name__, exc)
         if port_ready and self._port is not None:
             self._port.handle_ready()
 
@@ -897,6 +924,8 @@ def run(loop: GatewayLoop, clock: RealClock | SimClock, *, world: World | None =
     stats = RunStats()
     if pacer is None:
         pacer = Pacer(clock, period_ns, port=loop.port, pollables=pollables, pacing=pacing)
+    # The devices' descriptors (CAN, UDP) are served by the same poller from now on (connected by now).
+    watched = pacer.watch(loop.pollables()) if clock.paced else ()
     collector = _SlackCollector(pacing, stats)
     next_ns = clock.now_ns()
     end_ns = None if duration_s is None else next_ns + int(duration_s * 1e9)
@@ -921,6 +950,7 @@ def run(loop: GatewayLoop, clock: RealClock | SimClock, *, world: World | None =
             collector(pacer.wall_left_s(next_ns))
             pacer.wait_until(next_ns)
     finally:
+        pacer.unwatch(watched)
         loop.defer_publish = False
         collector.close()
     return stats

@@ -450,3 +450,32 @@ def test_sim_disarmed_axis_coasts_at_its_own_rate() -> None:
     finally:
         sim.stop()
         sniffer.close()
+
+
+def test_simulated_channel_has_a_descriptor_readable_while_frames_wait() -> None:
+    """As socketcan, the simulated channel's end gives the loop's poller a descriptor: readable
+    while frames wait for it, not once they are read."""
+    import select
+
+    from gateway.drivers.odrive_sim import SimulatorBus
+
+    channel = f"test-fd-{uuid.uuid4().hex}"
+    reader = SimulatorBus(channel=channel, receive_own_messages=False)
+    sender = SimulatorBus(channel=channel, receive_own_messages=False)
+    try:
+        fd = reader.fileno()
+        assert select.select([fd], [], [], 0)[0] == []
+        sender.send(can.Message(arbitration_id=0x009, data=b"\x01\x02", is_extended_id=False))
+        sender.send(can.Message(arbitration_id=0x029, data=b"\x03", is_extended_id=False))
+        assert select.select([fd], [], [], 0)[0] == [fd]
+        assert reader.recv(timeout=0).arbitration_id == 0x009
+        assert select.select([fd], [], [], 0)[0] == [fd]  # one still waits
+        assert reader.recv(timeout=0).arbitration_id == 0x029
+        assert reader.recv(timeout=0) is None
+        assert select.select([fd], [], [], 0)[0] == []
+        sender.send(can.Message(arbitration_id=0x009, data=b"\x04", is_extended_id=False))
+        assert [bytes(m.data) for m in reader.pending()] == [b"\x04"]
+        assert select.select([fd], [], [], 0)[0] == []
+    finally:
+        reader.shutdown()
+        sender.shutdown()

@@ -76,3 +76,34 @@ def test_rectangular_deadband_makes_diagonal_tasks_slower_than_circular():
     straight = abs((rect["t_x+"] + rect["t_x-"]) - (circ["t_x+"] + circ["t_x-"]))
     assert diagonal > 0.0, times
     assert diagonal > 2 * straight, times  # the shape matters on the diagonal, hardly along an axis
+
+
+def test_the_pacer_serves_every_device_descriptor_while_it_waits():
+    """CAN and UDP arrive in the loop's one poller: the frames a device sent while the loop waits are
+    taken in the wait itself (decoded and stamped), before any tick reads the driver."""
+    import time
+
+    from gateway.loop import Pacer, RealClock
+
+    clock = RealClock()
+    cfg = LoopConfig(swerve=HW.swerve)
+    devices, wiring, world = build_sim(HW, cfg, clock, goal_source=lambda t: None)
+    loop = GatewayLoop(devices, wiring, cfg)
+    pacer = Pacer(clock, 5_000_000)
+    try:
+        assert not loop.connect()
+        fds = pacer.watch(loop.pollables())
+        assert len(fds) == 1 + 1 + len(devices.force)  # the CAN channel, the pressure link, each F/T box
+        motors, pressure = devices.motors, devices.pressure
+        before = (motors._rx, pressure.codec.stats.received, [s._tracker.received for s in devices.force.values()])
+        time.sleep(0.03)  # longer than every device's period: each has something to send
+        world.step(clock.now_ns())
+        pacer.wait(0.0)  # no read in between
+        after = (motors._rx, pressure.codec.stats.received, [s._tracker.received for s in devices.force.values()])
+        assert after[0] > before[0] and after[1] > before[1], (before, after)
+        assert all(a > b for a, b in zip(after[2], before[2], strict=True)), (before, after)
+        pacer.unwatch(fds)
+        assert not pacer.watch(())
+    finally:
+        loop.close()
+        world.close()

@@ -18,8 +18,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from experiment_server.recording.mcap_sink import McapSink
-from experiment_server.recording.topics import (FOXGLOVE_BASE, FOXGLOVE_CMO, FOXGLOVE_GOAL, FOXGLOVE_TF,
-                                                Direction, Link, topic_for)
+from experiment_server.recording.scene import SceneTracker, Workspace
+from experiment_server.recording.topics import (FOXGLOVE_BASE, FOXGLOVE_CMO, FOXGLOVE_GOAL, FOXGLOVE_SCENE,
+                                                FOXGLOVE_TF, Direction, Link, topic_for)
 from protocols.codec import Message, encode_message
 
 log = logging.getLogger("comanip.recorder")
@@ -56,7 +57,7 @@ class SessionRecorder:
     def __init__(self, folder: Path, *, session_id: str, clock_ns: Callable[[], int] = time.monotonic_ns,
                  live: bool = False, rrd: bool = True, rerun_rate_hz: float = 50.0, strict: bool = False,
                  flush_interval_s: float | None = 1.0, session_start_ns: int | None = None,
-                 wall_minus_mono_ns: int | None = None) -> None:
+                 wall_minus_mono_ns: int | None = None, workspace: Workspace | None = None) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.session_id = session_id
@@ -73,6 +74,10 @@ class SessionRecorder:
             "wall_minus_mono_ns": str(self.wall_minus_mono_ns),
             "clock": "experiment server time.monotonic_ns",
         })
+        # The Foxglove 3D scene (/foxglove/scene) needs the study's region: given, or from the
+        # session folder's study.yaml (what `comanip serve` records); without either, no scene.
+        workspace = workspace or Workspace.of_folder(self.folder)
+        self.scene = SceneTracker(workspace) if workspace is not None else None
         self.view = None
         if rrd or live:
             from experiment_server.recording.rerun_view import RerunView, open_recording
@@ -125,7 +130,14 @@ class SessionRecorder:
             if p.get("goal") is not None:
                 self.mcap.write_json(FOXGLOVE_GOAL, "foxglove.PoseInFrame", p["goal"], log_time_ns=log_time,
                                      publish_time_ns=pub)
+            if self.scene is not None:
+                self.mcap.write_json(FOXGLOVE_SCENE, "foxglove.SceneUpdate", self.scene.on_goal(log_time, p.get("goal")),
+                                     log_time_ns=log_time, publish_time_ns=log_time)
             return
+        scene = self.scene.due(log_time) if self.scene is not None else None
+        if scene is not None:
+            self.mcap.write_json(FOXGLOVE_SCENE, "foxglove.SceneUpdate", scene, log_time_ns=log_time,
+                                 publish_time_ns=log_time)
         self.mcap.write_json(FOXGLOVE_BASE, "foxglove.PoseInFrame", p["base_pose"], log_time_ns=log_time,
                              publish_time_ns=pub)
         transforms = [_tf("world", "base", p["base_pose"]), _tf("world", "cmo", p["cmo_pose"]),

@@ -160,6 +160,21 @@ class BackendUnavailableError(DriverError):
     """The configured back end needs an optional package that is not installed."""
 
 
+@dataclass(frozen=True)
+class Readable:
+    """A driver's descriptor for the control loop's one poller (gateway/loop.py, ``Pacer``).
+
+    While the loop waits for its next deadline, a readable ``fd`` gets ``pump()``: the driver
+    takes what arrived (decoded and stamped on arrival), so the tick's own read finds the frames
+    done and only drains what came since. ``pump()`` never blocks and never raises for the device."""
+
+    fd: int
+    pump: Callable[[], None]
+
+    def fileno(self) -> int:
+        return self.fd
+
+
 class Driver(ABC):
     """Lifecycle shared by every device kind; subclasses fill in the ``_`` hooks.
 
@@ -185,6 +200,11 @@ class Driver(ABC):
 
     def now(self) -> int:
         return self._clock()
+
+    def pollables(self) -> tuple[Readable, ...]:
+        """The descriptors the loop's poller should serve while it waits (none when the link is down,
+        or its transport has no descriptor)."""
+        return ()
 
     def fault(self, source: str, code: str, detail: str) -> Fault:
         return Fault(self.kind, source, code, detail, self._clock())

@@ -19,7 +19,7 @@ import select
 import socket
 import time
 
-from gateway.drivers.base import Clock, Fault, ForceTorqueSensor, Status, WrenchReading
+from gateway.drivers.base import Clock, Fault, ForceTorqueSensor, Readable, Status, WrenchReading
 from gateway.drivers.config import NetFtConfig, NetFtSensorConfig
 from protocols import netft as rdt
 
@@ -119,6 +119,9 @@ class NetFtSensor(ForceTorqueSensor):
             rdt_sequence=self._record.rdt_sequence if self._record is not None else 0,
         )
 
+    def pollables(self) -> tuple[Readable, ...]:
+        return (Readable(self._sock.fileno(), self._receive),) if self._sock is not None else ()
+
     def bias(self) -> Status:
         """Software bias in the sensor (RDT 0x0042): its current load reads as zero."""
         self._require_connected("bias")
@@ -147,6 +150,12 @@ class NetFtSensor(ForceTorqueSensor):
                 self.wait_hook(wait_s)
             else:
                 select.select([self._sock], [], [], wait_s)
+        self._receive()
+
+    def _receive(self) -> None:
+        """Every record that has arrived, without waiting (the loop's poller calls it as they come)."""
+        if self._sock is None:
+            return
         for _ in range(_MAX_DRAIN):
             try:
                 data = self._sock.recv(2048)

@@ -48,6 +48,7 @@ from gateway.drivers.base import (
     Fault,
     Lifecycle,
     MotorAxes,
+    Readable,
     Status,
 )
 from gateway.drivers.config import OdriveAxisConfig, OdriveConfig
@@ -195,6 +196,16 @@ class OdriveAxes(MotorAxes):
         if sent:
             faults.extend(self._send_all(frames))
         return AxesWrite(now, sent, commanded, tuple(clamped), tuple(faults))
+
+    def pollables(self) -> tuple[Readable, ...]:
+        """The bus's descriptor (socketcan, the world process's bridge, the simulated channel), if it has one."""
+        if self._bus is None:
+            return ()
+        try:
+            fd = self._bus.fileno()
+        except NotImplementedError:
+            return ()
+        return (Readable(fd, self._receive),) if isinstance(fd, int) and fd >= 0 else ()
 
     def estop(self) -> Status:
         self._require_connected("estop")
@@ -420,6 +431,13 @@ class OdriveAxes(MotorAxes):
         if block_s > 0 and self.wait_hook is not None:
             self.wait_hook(block_s)
             timeout = 0.0
+        self._receive(timeout)
+
+    def _receive(self, timeout: float = 0.0) -> None:
+        """Every frame that has arrived (the first waited for up to ``timeout``; the loop's poller
+        calls it with none as they come)."""
+        if self._bus is None:
+            return
         for _ in range(_MAX_DRAIN):
             try:
                 msg = self._bus.recv(timeout=timeout)

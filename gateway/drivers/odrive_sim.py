@@ -35,6 +35,7 @@ By default a thread runs the nodes on the real clock; ``start(threaded=False)`` 
 from __future__ import annotations
 
 import inspect
+import os
 import queue
 import struct
 import threading
@@ -81,7 +82,53 @@ class SimulatorBus(VirtualBus):
     ``send_frame`` builds the copies straight from an ``odrive_can.Frame``. ``pending()``
     takes every frame queued for this end now, as ``recv(timeout=0)`` until None would on an
     end without filters (the simulator's).
+
+    ``fileno()`` gives an end a descriptor, as socketcan has: an eventfd, made when first asked
+    for, readable while frames wait in that end's queue, so the gateway's one poller serves the
+    simulated channel as it would the real bus. Ends nobody polls (unpaced runs, the nodes) make
+    no system call. With the threaded nodes a frame may land just as the reader empties its queue
+    and find the signal still set; it then waits for the next read (the tick drains every read).
     """
+
+    def fileno(self) -> int:
+        self._check_if_open()
+        rx = self.queue
+        fd = getattr(rx, "signal_fd", None)
+        if fd is None:
+            fd = rx.signal_fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)  # type: ignore[attr-defined]
+            rx.signalled = False  # type: ignore[attr-defined]
+            if rx.qsize():
+                self._signal(rx)
+        return fd
+
+    @staticmethod
+    def _signal(rx: queue.Queue) -> None:
+        if not rx.signalled:  # type: ignore[attr-defined]
+            rx.signalled = True  # type: ignore[attr-defined]
+            os.eventfd_write(rx.signal_fd, 1)  # type: ignore[attr-defined]
+
+    def _unsignal(self) -> None:
+        """This end's queue is empty: its descriptor stops being readable."""
+        rx = self.queue
+        if rx.signalled:  # type: ignore[attr-defined]
+            rx.signalled = False  # type: ignore[attr-defined]
+            try:
+                os.eventfd_read(rx.signal_fd)  # type: ignore[attr-defined]
+            except BlockingIOError:
+                pass
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg, filtered = super()._recv_internal(timeout)
+        if msg is None and getattr(self.queue, "signal_fd", None) is not None:
+            self._unsignal()
+        return msg, filtered
+
+    def shutdown(self) -> None:
+        fd = getattr(self.queue, "signal_fd", None)
+        super().shutdown()
+        if fd is not None:
+            self.queue.signal_fd = None  # type: ignore[attr-defined]
+            os.close(fd)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._deliver(msg.timestamp if self.preserve_timestamps else time.time(), msg.arbitration_id,
@@ -107,6 +154,9 @@ class SimulatorBus(VirtualBus):
                 bus_queue.put(copy, block=True, timeout=timeout)
             except queue.Full:
                 all_sent = False
+            else:
+                if getattr(bus_queue, "signal_fd", None) is not None:
+                    self._signal(bus_queue)
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
 
@@ -115,10 +165,13 @@ class SimulatorBus(VirtualBus):
         rx = self.queue
         if rx.maxsize:  # a bounded queue: take them one by one, so blocked senders are woken
             n = rx.qsize()  # only this end takes from its queue: all n are there
-            return [rx.get_nowait() for _ in range(n)]
-        with rx.mutex:  # unbounded (this bus's default): nobody waits to put, empty it at once
-            frames = list(rx.queue)
-            rx.queue.clear()
+            frames = [rx.get_nowait() for _ in range(n)]
+        else:
+            with rx.mutex:  # unbounded (this bus's default): nobody waits to put, empty it at once
+                frames = list(rx.queue)
+                rx.queue.clear()
+        if getattr(rx, "signal_fd", None) is not None:
+            self._unsignal()
         return frames
 
 

@@ -41,6 +41,7 @@ from gateway.drivers.base import (
     PressureLink,
     PressureReading,
     PressureWrite,
+    Readable,
     Status,
 )
 from gateway.drivers.config import PneumaticConfig
@@ -228,6 +229,9 @@ class MavlinkPressureLink(PressureLink):
             sent = True
         return PressureWrite(now, sent, commanded, tuple(clamped), tuple(faults))
 
+    def pollables(self) -> tuple[Readable, ...]:
+        return (Readable(self._sock.fileno(), self._receive),) if self._sock is not None else ()
+
     def link_stats(self) -> LinkStats:
         s = self.codec.stats
         return LinkStats(s.received, s.sent, s.unsigned_rejected, s.bad_signature, s.replay_rejected,
@@ -281,6 +285,12 @@ class MavlinkPressureLink(PressureLink):
                 self.wait_hook(wait_s)
             else:
                 select.select([self._sock], [], [], wait_s)
+        self._receive()
+
+    def _receive(self) -> None:
+        """Every datagram that has arrived, without waiting (the loop's poller calls it as they come)."""
+        if self._sock is None:
+            return
         for _ in range(_MAX_DRAIN):
             try:
                 data = self._sock.recv(4096)
