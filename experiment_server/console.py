@@ -269,6 +269,8 @@ commands (arguments in CAPITALS):
                           (says `sent`, then the gateway's answer: done, or refused and why)
   reapply                 apply the condition in force again (clear a deadman stop, the study's
                           steps, arm); the session pauses until it is done, then `resume`
+  go-anyway               give the set's first go although the CMO is not at the start yet
+                          (the headset shows the start; journaled, and the analysis flags the trial)
   tlx                     type the participant's NASA-TLX for this set (asks each value)
   survey                  type the participant's survey answers (asks each item)
   help | quit"""
@@ -311,7 +313,8 @@ class InteractiveConsole:
 
     def poll(self, view: RunnerView) -> list[tuple[str, dict[str, Any]]]:
         shown = (view.state, view.paused, view.set_index, view.task_index, view.attempt, view.headsets,
-                 view.gateway.supervisor, view.gateway.ready, view.refusal, view.alignment, view.applying)
+                 view.gateway.supervisor, view.gateway.ready, view.refusal, view.alignment, view.applying,
+                 view.start_distance_m is not None)
         now = self._clock()
         running = view.trial_elapsed_s is not None or view.timer_s is not None
         if shown != self._shown or (running and self._form is None and now - self._last_status >= self._status_every_s):
@@ -443,7 +446,9 @@ def format_view(v: RunnerView) -> str:
     if v.task_index is not None:
         parts.append(f"task {v.task_index + 1}/{v.n_tasks} {v.task or ''}"
                      + (f" attempt {v.attempt}" if v.attempt else ""))
-    if v.trial_elapsed_s is not None:
+    if v.start_distance_m is not None:
+        parts.append(f"waiting for the CMO at the start ({v.start_distance_m:.2f} m away; go-anyway to override)")
+    elif v.trial_elapsed_s is not None:
         parts.append(f"t = {v.trial_elapsed_s:.1f} s")
     elif v.timer_s is not None:
         parts.append(f"timer {v.timer_s:.1f} s")

@@ -220,6 +220,7 @@ class RunnerView:
     gateway_answer: tuple[int, Mapping[str, Any] | None] = (0, None)  # (count, latest) answer to an operator command
     alignment: str = ""  # frame alignment: "" none yet, else how the last one went
     loop_warning: str = ""  # the latest slow-loop warning; changes at most once every 10 s
+    start_distance_m: float | None = None  # the go waits for the CMO at the task's start, this far away
 
 
 class Runner:
@@ -396,7 +397,7 @@ class Runner:
             headsets=tuple(c.client_id for c in self.headset.clients() if c.live), gateway=self.gateway.health(),
             prompt=e.current_prompt(), ended=e.ended, ended_status=snap["ended_status"],
             refusal=e.change_refusal, applying=e.describe_change(), gateway_answer=e.operator_answer,
-            alignment=self._alignment, loop_warning=self.loop.warning)
+            alignment=self._alignment, loop_warning=self.loop.warning, start_distance_m=e.start_distance_m)
 
     # -- commit, then act --------------------------------------------------------------------
 

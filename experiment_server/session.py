@@ -41,6 +41,12 @@ zero), arm — and only then does `resume` succeed. After a server restart mid-s
 still reports the condition kept it and its rest pose: it is only cleared and armed (the whole
 condition follows if it refuses to arm), so the rest pose is not taken again mid-set.
 An aborted attempt, and a pause, take the goal away (`task_goal` with no goal) until the next go.
+
+Start: the paper's participants "start and end each set in the center of the experimental
+workspace". When the countdown before a set's first task (or a new attempt at it) is over and
+the CMO is not within the completion tolerance of the task's start, there is no go yet: the
+headset is shown the start (`task_goal` with that pose and no task) and the go follows once the
+CMO is there (`cmo_at_start`, fed by `tick`), or when the operator says `go_anyway` (journaled).
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from experiment_server import tlx as tlx_scoring
+from experiment_server.completion import GoalPose, within_tolerance
 from experiment_server.plan import SessionPlan
 from experiment_server.study import Study
 from protocols.poses import pose_in_frame
@@ -80,7 +87,7 @@ STATES: tuple[str, ...] = (
 # What the operator can do at the console (each is an Event named after the action).
 OPERATOR_ACTIONS: tuple[str, ...] = (
     "consent", "end_familiarization", "confirm_support_removed", "confirm_support_returned",
-    "pause", "resume", "abort_task", "note", "end_early", "gateway", "reapply_condition",
+    "pause", "resume", "abort_task", "note", "end_early", "gateway", "reapply_condition", "go_anyway",
 )
 GATEWAY_OPERATOR_COMMANDS: tuple[str, ...] = ("arm", "disarm", "estop", "clear_estop", "zero", "mrac_settle", "mrac_freeze")
 # Everything else an operator does is refused while the session is paused.
@@ -117,7 +124,7 @@ class Event:
     `task_completed` {set_index, task_index, attempt, entered_ns, confirmed_ns, path_length_m},
     `timer` {timer}, `change_timer` {timer: retry | settle | check}, `headset_connected`,
     `headset_dropped`, `gateway_ready`, `gateway_stopped` {reason}, `gateway_reset` {tick, before},
-    `restarted`.
+    `restarted`, `cmo_at_start` {distance_m} (the CMO reached the start the session waits for).
     """
 
     name: str
@@ -302,7 +309,10 @@ TABLE: tuple[Row, ...] = (
     Row("applying_condition", "gateway_ack", "=", guard="change_refused", actions=("retry_later",)),
     Row("applying_condition", "gateway_ack", "=", actions=("record_ack",)),
     Row("support_removal", "confirm_support_removed", "task_pause", guard="participant_ready", actions=("first_task",)),
-    Row("task_pause", "timer", "task_go", guard="pause_over"),
+    Row("task_pause", "timer", "task_go", guard="pause_over_at_start"),
+    Row("task_pause", "timer", "=", guard="pause_over", actions=("bring_to_start",)),
+    Row("task_pause", "cmo_at_start", "task_go", guard="bringing_to_start", actions=("start_reached",)),
+    Row("task_pause", "go_anyway", "task_go", guard="bringing_to_start", actions=("start_reached",)),
     Row("task_go", "task_completed", "task_pause", guard="more_tasks", actions=("complete_trial", "next_task")),
     Row("task_go", "task_completed", "support_return", guard="last_task", actions=("complete_trial",)),
     Row("task_go", "abort_task", "task_pause", actions=("abort_trial",)),
@@ -358,7 +368,8 @@ _GUARD_LABELS = {
     "retry_due": "retry", "settled": "wait over", "check_due": "gateway state seen",
     "condition_in_force": "a condition in force",
     "familiarization_over": "limit reached", "participant_ready": "headset + robot ready",
-    "pause_over": "countdown over", "more_tasks": "more tasks", "last_task": "last task",
+    "pause_over": "countdown over", "pause_over_at_start": "countdown over, CMO at the start",
+    "bringing_to_start": "waiting for the CMO at the start", "more_tasks": "more tasks", "last_task": "last task",
     "more_sets": "more sets", "last_set": "last set",
 }
 
@@ -429,6 +440,7 @@ def _new_context() -> dict[str, Any]:
         "consent_given": False,
         "completed_trials": 0,
         "prompt_seq": 0,          # numbers every prompt shown, so a prompt shown again is a new one
+        "to_start": False,        # the countdown is over; the go waits for the CMO at the task's start
         "ended_status": None,
         "headset_connected": False,
         "gateway_ready": False,
@@ -484,6 +496,12 @@ class Engine:
         """The running attempt (set_index, task_index, task, attempt, go_ns, goal), if any."""
         t = self._ctx["trial"]
         return None if t is None or self._ctx["state"] != "task_go" or self._ctx["paused"] else dict(t)
+
+    @property
+    def start_distance_m(self) -> float | None:
+        """While the go waits for the CMO at the task's start: how far the CMO is from it (None
+        when not waiting, or no pose has arrived)."""
+        return self._distance_from_start(self._ctx) if self._ctx["to_start"] else None
 
     def timer_remaining_ns(self, now_ns: int) -> int | None:
         t = self._ctx["timer"]
@@ -586,6 +604,9 @@ class Engine:
             if not step.accepted:
                 self._ctx["timer"] = None
             steps.append(step)
+        if self._ctx["to_start"] and not self._ctx["paused"] and self._at_start(self._ctx):
+            away = self._distance_from_start(self._ctx) or 0.0
+            steps.append(self.handle(Event("cmo_at_start", {"distance_m": round(away, 4)}), now_ns))
         return steps
 
     def _change_due(self, now_ns: int) -> str | None:
@@ -719,6 +740,8 @@ class Engine:
             say("Please grasp the handles. The support will be removed.")
         elif state == "task_pause" and ctx["paused"]:
             say("Paused. Please wait.")
+        elif state == "task_pause" and ctx["to_start"]:
+            self._show_start(ctx, now_ns, out)
         elif state == "task_pause":
             out.actions.append(Publish("ui_prompt", _prompt("pause", "Next task in",
                                                             countdown_s=self.timer_seconds(ctx, now_ns))))
@@ -767,6 +790,7 @@ class Engine:
         attempt = ctx["attempts"].get(key, 0) + 1
         ctx["attempts"][key] = attempt
         ctx["timer"] = None
+        ctx["to_start"] = False
         goal = (task.goal.x, task.goal.y, task.goal.yaw)
         ctx["trial"] = {"set_index": s.set_index, "task_index": task.task_index, "task": task.task,
                         "attempt": attempt, "go_ns": now_ns, "goal": list(goal)}
@@ -845,6 +869,40 @@ class Engine:
 
     def _g_pause_over(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
         return (e.args.get("timer") == "pause", "not the pause timer")
+
+    def _g_pause_over_at_start(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        if e.args.get("timer") != "pause":
+            return False, "not the pause timer"
+        return (ctx["task_index"] != 0 or self._at_start(ctx), "the CMO is not at the task's start")
+
+    def _g_bringing_to_start(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
+        if ctx["to_start"]:
+            return True, ""
+        return False, "the session is not waiting for the CMO at the start (the go comes after the countdown)"
+
+    def _task_start(self, ctx: Mapping[str, Any]) -> tuple[float, float, float]:
+        """The planned start (x, y, yaw) of the current task: the workspace centre, then the previous goal."""
+        s = self.plan.sets[ctx["set_index"]]
+        if ctx["task_index"] == 0:
+            return self.study.origin_x, self.study.origin_y, math.radians(self.study.origin_yaw_deg)
+        prev = s.tasks[ctx["task_index"] - 1].goal
+        return prev.x, prev.y, prev.yaw
+
+    def _distance_from_start(self, ctx: Mapping[str, Any]) -> float | None:
+        if self._last_cmo is None:
+            return None
+        sx, sy, _ = self._task_start(ctx)
+        return math.hypot(self._last_cmo[0] - sx, self._last_cmo[1] - sy)
+
+    def _at_start(self, ctx: Mapping[str, Any]) -> bool:
+        """The latest CMO within the completion tolerance (position and yaw) of the task's start."""
+        if self._last_cmo is None:
+            return False
+        sx, sy, syaw = self._task_start(ctx)
+        x, y, yaw = self._last_cmo
+        rule = self.study.completion
+        return within_tolerance(GoalPose(sx, sy, syaw), x, y, yaw, rule.position_tolerance_m,
+                                math.radians(rule.yaw_tolerance_deg))
 
     def _g_participant_ready(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
         c = ctx["change"]
@@ -1112,7 +1170,30 @@ class Engine:
             out.actions.append(Publish("task_goal", _goal_payload(None, None, ctx)))
 
     def _a_restart_countdown(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["to_start"] = False
         self._start_timer(ctx, "pause", self.study.pause_s, now_ns)
+
+    def _a_bring_to_start(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        ctx["timer"] = None
+        ctx["to_start"] = True
+        away = self._distance_from_start(ctx)
+        sx, sy, syaw = self._task_start(ctx)
+        out.records.append(EventRecord("waiting_for_start", ctx["state"], {
+            "start": [sx, sy, syaw], "cmo": None if self._last_cmo is None else list(self._last_cmo),
+            "distance_m": None if away is None else round(away, 4)}))
+        self._show_start(ctx, now_ns, out)
+
+    def _a_start_reached(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
+        away = self._distance_from_start(ctx)
+        out.records.append(EventRecord("start_reached" if e.name == "cmo_at_start" else "start_overridden", ctx["state"],
+                                       {"distance_m": None if away is None else round(away, 4)}))
+
+    def _show_start(self, ctx: dict[str, Any], now_ns: int, out: _Out) -> None:
+        """The headset shows where to bring the CMO: the start, as a goal with no task."""
+        sx, sy, syaw = self._task_start(ctx)
+        payload = _goal_payload(pose_in_frame(sx, sy, self.study.goal_z_m, yaw=syaw, t_ns=now_ns), None, ctx)
+        out.actions.append(Publish("task_goal", payload))
+        out.actions.append(Publish("ui_prompt", _prompt("instruction", "Please bring the object to the start.")))
 
     def _a_pause(self, ctx: dict[str, Any], e: Event, now_ns: int, out: _Out) -> None:
         if ctx["paused"]:

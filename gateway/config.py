@@ -118,7 +118,7 @@ class Condition:
     stiffness: str = "medium"
     reference_point: ReferencePoint = ReferencePoint.CMO_CENTRE  # the paper's analysed sets
     k_p: float = 2.5  # 1/s, chosen: 0.5 m/s needs 0.2 m beyond the band
-    delta_db: float = 0.08  # m, chosen: above tracker noise and the arm's rest-position scatter
+    delta_db: float = 0.05  # m, studies/paper.yaml's (chosen there: above tracker noise and arm sag)
     deadband_shape: DeadbandShape = DeadbandShape.RECTANGULAR  # the paper's
     v_max: float = 0.5  # m/s, the paper's safety limit
     k_yaw: float = 0.0  # 1/s, 0 = off (the paper commands no rotation)
@@ -326,6 +326,9 @@ class PlantParams:
     base_accel_max: float = 1.0  # m/s^2, chosen; see swerve.accel_from_vel_ramp for the ODrive link
     base_yaw_accel_max: float = 2.0  # rad/s^2, chosen
     substep_s: float = 0.002  # integration step inside one plant step
+    # Where the CMO's centre starts (world x, y in m, yaw in rad): the workspace centre of
+    # studies/paper.yaml, where the paper's participants started and ended each set.
+    cmo_start: tuple[float, float, float] = (0.0, 0.0, 0.0)
     cmo: CmoGeometry = field(default_factory=CmoGeometry)
     arm: ArmGeometry = field(default_factory=ArmGeometry)
     trackers: TrackerOffsets = field(default_factory=TrackerOffsets)

@@ -57,6 +57,7 @@ class Driver:
         self.steps: list[Step] = [self.engine.start(self.now)]
         self.gateway: GatewaySeen | None = None  # what tick() is told of the gateway's state
         self.gateway_tick = 1000
+        self.cmo: tuple[float, float, float] = (0.0, 0.0, 0.0)  # what tick() is told of the CMO (x, y, yaw)
 
     def _check(self, step: Step) -> Step:
         for a in step.actions:
@@ -78,7 +79,7 @@ class Driver:
             self.gateway_tick += 1
             self.gateway = GatewaySeen(self.gateway_tick, self.gateway.supervisor, self.gateway.stop_reasons,
                                        self.gateway.condition)
-        return [self._check(s) for s in self.engine.tick(self.now, (0.0, 0.0, 0.0), self.gateway)]
+        return [self._check(s) for s in self.engine.tick(self.now, self.cmo, self.gateway)]
 
     def ack_condition(self, ok: bool = True, reason: str = "", supervisor: str = "RUNNING") -> Step:
         """Ack the gateway command the engine waits for."""
@@ -546,6 +547,83 @@ def test_an_aborted_attempt_and_a_pause_take_the_goal_away_until_the_next_go(stu
     # a pause takes it away too (the participant waits); the next go shows a goal again
     paused = d.do("pause")
     assert [a.payload["goal"] for a in paused.actions if isinstance(a, Publish) and a.type == "task_goal"] == [None]
+
+
+def _goals(steps: list[Step]) -> list[dict[str, Any]]:
+    return [a.payload for st in steps for a in st.actions if isinstance(a, Publish) and a.type == "task_goal"]
+
+
+def _events(steps: list[Step], name: str) -> list[EventRecord]:
+    return [r for st in steps for r in st.records if isinstance(r, EventRecord) and r.event == name]
+
+
+def test_the_first_task_waits_for_the_cmo_at_the_start_and_the_headset_shows_it(study):
+    """The paper's sets start in the workspace centre: no go while the CMO is elsewhere."""
+    d = Driver(study)
+    d.to_support_removal()
+    d.cmo = (1.577, 0.0, 0.0)  # where the simulated world once started it
+    assert d.do("confirm_support_removed").accepted
+    steps = d.wait(study.pause_s + 0.001)
+    assert d.engine.state == "task_pause" and d.engine.trial is None
+    shown = _goals(steps)[-1]
+    assert shown["task"] is None and shown["task_index"] is None
+    assert (shown["goal"]["pose"]["position"]["x"], shown["goal"]["pose"]["position"]["y"]) == (study.origin_x, study.origin_y)
+    assert _events(steps, "waiting_for_start")[0].detail["distance_m"] == pytest.approx(1.577)
+    assert d.engine.start_distance_m == pytest.approx(1.577)
+    assert d.wait(30.0) == [] and d.engine.state == "task_pause"  # it waits as long as it takes
+    d.cmo = (0.0, 0.0, math.radians(2 * study.completion.yaw_tolerance_deg))  # there, but turned too far
+    assert d.wait(0.1) == [] and d.engine.state == "task_pause"
+    d.cmo = (0.8 * study.completion.position_tolerance_m, 0.0, 0.0)
+    steps = d.wait(0.1)
+    assert d.engine.state == "task_go" and d.engine.start_distance_m is None
+    assert _events(steps, "start_reached")[0].detail["distance_m"] == pytest.approx(0.8 * study.completion.position_tolerance_m)
+    start = next(r for st in steps for r in st.records if isinstance(r, TrialStart))
+    assert start.cmo_at_go == d.cmo and start.planned_start == (study.origin_x, study.origin_y)
+    assert _goals(steps)[-1]["task"] == start.task
+
+
+def test_the_operator_can_give_go_without_the_cmo_at_the_start_and_it_is_journaled(study):
+    d = Driver(study)
+    d.to_support_removal()
+    d.cmo = (0.4, -0.3, 0.0)
+    d.do("confirm_support_removed")
+    refused = d.do("go_anyway")  # during the countdown: the go comes after it
+    assert not refused.accepted and "not waiting for the CMO" in refused.reason
+    assert refused.records == (OperatorRecord("go_anyway", {}, False, refused.reason),)
+    d.wait(study.pause_s + 0.001)
+    step = d.do("go_anyway")
+    assert step.accepted and d.engine.state == "task_go"
+    assert step.records[0] == OperatorRecord("go_anyway", {}, True, "")
+    assert _events([step], "start_overridden")[0].detail["distance_m"] == pytest.approx(0.5)
+
+
+def test_a_pause_while_waiting_for_the_start_hides_it_and_resume_shows_it_again(study):
+    d = Driver(study)
+    d.to_support_removal()
+    d.cmo = (0.5, 0.0, 0.0)
+    d.do("confirm_support_removed")
+    d.wait(study.pause_s + 0.001)
+    assert _goals([d.do("pause")])[-1]["goal"] is None
+    d.cmo = (0.0, 0.0, 0.0)
+    assert d.wait(1.0) == [] and d.engine.state == "task_pause"  # paused: no go, even at the start
+    d.cmo = (0.5, 0.0, 0.0)
+    step = d.do("resume")
+    assert _goals([step])[-1]["goal"] is not None and _goals([step])[-1]["task"] is None
+    d.cmo = (0.0, 0.0, 0.0)
+    d.wait(0.1)
+    assert d.engine.state == "task_go"
+
+
+def test_only_a_sets_first_task_waits_for_the_start(study):
+    """Later tasks start where the last one was completed (inside the tolerance): they are not held."""
+    d = Driver(study)
+    d.to_support_removal()
+    d.do("confirm_support_removed")
+    d.go()
+    d.complete()
+    d.cmo = (9.0, 9.0, 0.0)  # far from the next task's start: still its go comes after the countdown
+    d.go()
+    assert d.engine.trial["task_index"] == 1
 
 
 def test_after_a_server_restart_a_gateway_that_will_not_arm_gets_the_whole_condition(study):

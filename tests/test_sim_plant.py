@@ -42,8 +42,18 @@ def _hold(plant: PlanarPlant, force: tuple[float, float], seconds: float, dt: fl
 # ---------------------------------------------------------------- plant
 
 
+def test_the_cmo_starts_at_the_workspace_centre() -> None:
+    """The paper's sets start in the centre: the base stands where the CMO's centre is at cmo_start."""
+    st = PlanarPlant(PlantParams(), MEDIUM, Q_REST).state
+    assert st.cmo_pose.position[:2] == pytest.approx((0.0, 0.0), abs=1e-12) and st.cmo_pose.yaw == pytest.approx(0.0)
+    assert st.base_pose.position[0] < -1.0  # the base stands behind the arm and the CMO
+    st = PlanarPlant(PlantParams(cmo_start=(0.4, -0.3, 0.5)), MEDIUM, Q_REST).state
+    assert st.cmo_pose.position[:2] == pytest.approx((0.4, -0.3), abs=1e-12) and st.cmo_pose.yaw == pytest.approx(0.5)
+    assert st.arm_displacement == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)  # at rest, only placed elsewhere
+
+
 def test_base_follows_the_twist_through_the_acceleration_limit() -> None:
-    plant = PlanarPlant(PlantParams(base_accel_max=1.0), MEDIUM, Q_REST)
+    plant = PlanarPlant(PlantParams(base_accel_max=1.0), MEDIUM, Q_REST, base_pose=Pose.identity())
     for _ in range(50):  # 0.25 s at 1 m/s^2
         st = plant.step(Twist2D(0.5, 0.0, 0.0), (0.0, 0.0), 0.0, 0.005)
     assert st.base_twist.v_x == pytest.approx(0.25)
@@ -56,7 +66,7 @@ def test_base_follows_the_twist_through_the_acceleration_limit() -> None:
 
 
 def test_static_push_displaces_the_arm_by_force_over_stiffness() -> None:
-    plant = PlanarPlant(PlantParams(), MEDIUM, Q_REST)
+    plant = PlanarPlant(PlantParams(), MEDIUM, Q_REST, base_pose=Pose.identity())
     rest = plant.state
     assert rest.arm_displacement == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
     rest_ee = arm_forward(Q_REST, PlantParams().arm).end_effector

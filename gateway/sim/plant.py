@@ -133,8 +133,13 @@ class PlanarPlant:
         self._cmo_inertia = params.cmo.yaw_inertia
         self._r_ec = (float(params.cmo.ee_to_centre.position[0]), float(params.cmo.ee_to_centre.position[1]))
         self._r_eh = (float(params.cmo.ee_to_handles.position[0]), float(params.cmo.ee_to_handles.position[1]))
-        base = base_pose if base_pose is not None else Pose.identity()
-        self._xb, self._yb, self._psib = float(base.position[0]), float(base.position[1]), base.yaw
+        if base_pose is None:  # where the base must stand for the CMO to start at params.cmo_start
+            cx, cy, cyaw = params.cmo_start
+            psib = cyaw - self._rest_yaw
+            rx, ry = _rot(psib, self._rest_xyz[0], self._rest_xyz[1])
+            ox, oy = _rot(cyaw, *self._r_ec)
+            base_pose = Pose.from_xy_yaw(cx - rx - ox, cy - ry - oy, psib)
+        self._xb, self._yb, self._psib = float(base_pose.position[0]), float(base_pose.position[1]), base_pose.yaw
         self._vx = self._vy = self._w = 0.0  # the base's actual twist, base frame
         # CMO state: centre position, yaw, and their rates, starting at rest.
         ax, ay = self._anchor()

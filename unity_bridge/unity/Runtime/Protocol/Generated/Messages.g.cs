@@ -540,7 +540,7 @@ namespace Comanip.Headset.Protocol
         }
     }
 
-    /// <summary>task_goal: The goal CMO pose the participant must reach (the opaque CMO in VR), with the task and its place in the plan. `goal` is null when no goal is shown.</summary>
+    /// <summary>task_goal: The goal CMO pose the participant must reach (the opaque CMO in VR), with the task and its place in the plan. `goal` is null when no goal is shown. A goal with `task` and `task_index` null is the set's start, shown before its first go while the CMO is not there yet: bring the CMO to it (no task is timed).</summary>
     public sealed class TaskGoalMsg
     {
         [JsonProperty("goal", Required = Required.AllowNull)]
