@@ -20,7 +20,7 @@ from mcap.writer import CompressionType, Writer
 
 from protocols.schema import envelope_schema
 
-FOXGLOVE_SCHEMAS = ("PoseInFrame", "FrameTransforms")
+FOXGLOVE_SCHEMAS = ("PoseInFrame", "FrameTransforms", "SceneUpdate")
 
 
 def _foxglove_schema(name: str) -> bytes:

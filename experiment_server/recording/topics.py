@@ -7,7 +7,8 @@
 - `/gateway/in/<type>` (state stream, acks) and `/gateway/out/<type>` (commands,
   deadman heartbeats);
 - `/session/<type>` for session events and operator actions;
-- `/foxglove/...` for the same poses again under Foxglove's well-known schemas.
+- `/foxglove/...` for the same poses again under Foxglove's well-known schemas, and the 3D
+  scene (`/foxglove/scene`, foxglove.SceneUpdate: region, nodes, CMO, base, goal).
 """
 
 from __future__ import annotations
@@ -34,3 +35,4 @@ FOXGLOVE_CMO = "/foxglove/cmo_pose"
 FOXGLOVE_GOAL = "/foxglove/goal_pose"
 FOXGLOVE_BASE = "/foxglove/base_pose"
 FOXGLOVE_TF = "/foxglove/tf"
+FOXGLOVE_SCENE = "/foxglove/scene"
