@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from analysis.data import DataError
-from analysis.report import AnalysisError, AnalysisOptions, analyze
+from analysis.report import START_TOLERANCE_M, AnalysisError, AnalysisOptions, analyze
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -25,11 +25,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="use every set, not only those the study marks for the analysis")  # fmt: skip
     parser.add_argument("--velocity-span", type=float, default=0.0, metavar="S",
                         help="smooth velocities as a symmetric difference over S seconds (default 0: none)")  # fmt: skip
+    parser.add_argument("--start-tolerance", type=float, default=START_TOLERANCE_M, metavar="M",
+                        help="flag trials whose CMO at go is further than M metres from the planned start "
+                             f"(default {START_TOLERANCE_M:g}: the paper study's completion tolerance)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
     if args.velocity_span < 0:
         print("comanip analyze: --velocity-span must be >= 0", file=sys.stderr)
+        return 2
+    if not args.start_tolerance > 0:
+        print("comanip analyze: --start-tolerance must be > 0", file=sys.stderr)
         return 2
     options = AnalysisOptions(
         all_sets=args.all_sets,
@@ -38,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
         ours_label=args.label,
         compare=tuple(args.compare) if args.compare else None,
         velocity_span_s=args.velocity_span,
+        start_tolerance_m=args.start_tolerance,
     )
     try:
         result = analyze(args.sessions, args.out, options)

@@ -122,7 +122,7 @@ class TrialRecord:
     goal_x: float
     goal_y: float
     goal_yaw: float
-    start_x: float | None  # CMO position at go as the server saw it (None if no pose had arrived)
+    start_x: float | None  # the planned start: the previous task's goal, the workspace centre for the first
     start_y: float | None
     trajectory: Trajectory | None = field(default=None, compare=False)
 

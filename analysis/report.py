@@ -50,6 +50,10 @@ from analysis.tables import (
 COMPARED_METRICS = ("completion_time_s", "scaled_path_length")
 
 
+OFF_START = "started away from its planned start"
+START_TOLERANCE_M = 0.05  # studies/paper.yaml's completion tolerance: a task's start is reached within it
+
+
 class AnalysisError(ValueError):
     """The analysis as asked cannot run (bad reference file, unknown condition, nothing to analyse)."""
 
@@ -62,6 +66,7 @@ class AnalysisOptions:
     ours_label: str = "ours"
     compare: tuple[str, str] | None = None
     velocity_span_s: float = 0.0
+    start_tolerance_m: float = START_TOLERANCE_M  # a trial whose CMO at go is further from its planned start is flagged
 
 
 @dataclass
@@ -89,7 +94,8 @@ class AnalysisOutput:
 NO_POSES = "CMO poses do not cover the trial"
 
 
-def trial_result(tr: TrialRecord, velocity_span_s: float) -> tuple[TrialResult, np.ndarray | None, str]:
+def trial_result(tr: TrialRecord, velocity_span_s: float,
+                 start_tolerance_m: float = START_TOLERANCE_M) -> tuple[TrialResult, np.ndarray | None, str]:
     """Metrics of one attempt, its x-velocity samples, and the full reason when path metrics are missing.
 
     Completion time needs only the trial's events, so it is kept even when the poses are missing;
@@ -117,9 +123,24 @@ def trial_result(tr: TrialRecord, velocity_span_s: float) -> tuple[TrialResult, 
     except metrics.MetricsError as exc:
         return TrialResult(**base, completion_time_s=ct, **no_path, note=str(exc)), None, str(exc)
     note = "" if math.isfinite(m.scaled_path_length) else "start within 5 cm of the goal"
+    start = _start_check(tr, m, start_tolerance_m)
+    if start["start_offset_m"] > start_tolerance_m and not note:
+        note = OFF_START
     res = TrialResult(**base, completion_time_s=ct, path_length_m=m.path_length_m, direct_distance_m=m.direct_distance_m,
-                      scaled_path_length=m.scaled_path_length, n_samples=m.n_samples, max_gap_s=m.max_gap_s, note=note)  # fmt: skip
+                      scaled_path_length=m.scaled_path_length, n_samples=m.n_samples, max_gap_s=m.max_gap_s, note=note,
+                      **start)  # fmt: skip
     return res, vx, note
+
+
+def _start_check(tr: TrialRecord, m: metrics.TrialMetrics, start_tolerance_m: float) -> dict[str, float]:
+    """Where the trial began against its planned start (trials.csv start_x/start_y), and the path
+    length over the planned distance beside the paper's (over the actual start-to-end distance)."""
+    nan = float("nan")
+    if tr.start_x is None or tr.start_y is None:
+        return dict(start_offset_m=nan, nominal_distance_m=nan, scaled_path_length_nominal=nan)
+    nominal = math.hypot(tr.goal_x - tr.start_x, tr.goal_y - tr.start_y)
+    return dict(start_offset_m=math.hypot(m.go_x - tr.start_x, m.go_y - tr.start_y), nominal_distance_m=nominal,
+                scaled_path_length_nominal=m.path_length_m / nominal if nominal >= metrics.MIN_DIRECT_DISTANCE_M else nan)
 
 
 def collect(session: SessionData, options: AnalysisOptions, into: Collected) -> None:
@@ -137,16 +158,23 @@ def collect(session: SessionData, options: AnalysisOptions, into: Collected) -> 
     if not options.all_sets:
         into.excluded_sets += sum(1 for v in counts.values() if not v)
     missing: dict[str, list[str]] = {}  # note -> "set 3 t_x+ (detail)" of each trial without path metrics
+    off_start: list[str] = []  # trials whose CMO at go was further than the tolerance from the planned start
     for tr in session.trials:
         if not (options.all_sets or tr.counts_for_analysis):
             continue
-        res, vx, detail = trial_result(tr, options.velocity_span_s)
+        res, vx, detail = trial_result(tr, options.velocity_span_s, options.start_tolerance_m)
         into.results.append(res)
+        if res.note == OFF_START:
+            off_start.append(f"set {tr.set_index} {tr.task} attempt {tr.attempt} ({res.start_offset_m:.2f} m)")
         if res.status == "completed" and math.isnan(res.scaled_path_length):
             into.no_path[res.note] += 1
             missing.setdefault(res.note, []).append(f"set {tr.set_index} {tr.task} attempt {tr.attempt} ({detail})")
         if vx is not None and len(vx):
             into.vx.setdefault(tr.condition, []).append(vx)
+    if off_start:
+        more = f" and {len(off_start) - 1} more" if len(off_start) > 1 else ""
+        into.problems.append(f"{name}: {len(off_start)} trial(s) {OFF_START} (CMO at go more than "
+                             f"{options.start_tolerance_m:g} m from it): first {off_start[0]}{more}")
     for note, which in missing.items():
         more = f" and {len(which) - 1} more" if len(which) > 1 else ""
         into.problems.append(f"{name}: {len(which)} trial(s) without path metrics, {note}: first {which[0]}{more}")
@@ -285,6 +313,12 @@ def _summary_lines(c: Collected, options: AnalysisOptions) -> list[str]:
         f"Sets used: {sets}" + (f"; {c.excluded_sets} set(s) left out." if c.excluded_sets else "."),
         "Velocities: finite differences of the recorded CMO poses, "
         + (f"symmetric over {options.velocity_span_s} s." if options.velocity_span_s else "no smoothing."),
+        "Scaled path length: path length over the actual start-to-end distance (the CMO at go and at "
+        "completion), as the paper's table defines it; trials.csv also gives it over the planned distance "
+        "(scaled_path_length_nominal) and each trial's start_offset_m. "
+        + (f"{off} trial(s) started more than {options.start_tolerance_m:g} m from their planned start (note: "
+           f"{OFF_START!r})." if (off := sum(r.note == OFF_START for r in c.results)) else
+           f"Every trial started within {options.start_tolerance_m:g} m of its planned start."),
     ]
     return lines
 

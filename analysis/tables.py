@@ -62,6 +62,11 @@ class TrialResult:
     n_samples: int
     max_gap_s: float
     note: str = ""
+    # How far from its planned start the trial began, and the path against the planned distance:
+    # a trial that starts off its start moves a different distance than the task names.
+    start_offset_m: float = float("nan")  # CMO at go to the planned start
+    nominal_distance_m: float = float("nan")  # planned start to goal
+    scaled_path_length_nominal: float = float("nan")  # path length / nominal distance
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from analysis import data, tables
+import numpy as np
+
+from analysis import data, report, tables
 from analysis.synthetic import SyntheticStudy, write_study
 from comanip.cli import main
 
@@ -259,3 +261,42 @@ def test_bad_arguments_exit_2(study, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no completed trials for ['A', 'Z']" in err and "--all-sets" in err
     assert main(["analyze", str(study), "--out", str(tmp_path / "o"), "--velocity-span", "-1"]) == 2
+
+
+def _straight_trial(start_x: float, go_x: float, goal_x: float = 1.0) -> data.TrialRecord:
+    """A completed t_x+ attempt whose CMO moved in a straight line from go_x to the goal in 4 s."""
+    t = np.arange(0, 41) * 100_000_000
+    x = go_x + (goal_x - go_x) * np.arange(41) / 40
+    traj = data.Trajectory(t, x, np.zeros(41), np.zeros(41))
+    return data.TrialRecord(participant_id="P-AAAAAA", session_id="S-1", set_index=0, condition="B",
+                            counts_for_analysis=True, task="t_x+", attempt=1, status="completed", go_ns=0,
+                            completed_ns=4_000_000_000, goal_x=goal_x, goal_y=0.0, goal_yaw=0.0,
+                            start_x=start_x, start_y=0.0, trajectory=traj)
+
+
+def test_a_trial_that_started_off_its_planned_start_is_flagged_and_scored_both_ways():
+    """A 1 m task begun 0.83 m behind its start: the paper's scaled path length (over the actual
+    start-to-end distance) looks normal, the one over the planned distance does not; the trial is flagged."""
+    res, _, _ = report.trial_result(_straight_trial(start_x=0.0, go_x=-0.83), 0.0)
+    assert res.scaled_path_length == pytest.approx(1.0)
+    assert res.nominal_distance_m == pytest.approx(1.0)
+    assert res.scaled_path_length_nominal == pytest.approx(1.83)
+    assert res.start_offset_m == pytest.approx(0.83)
+    assert res.note == report.OFF_START
+    ok, _, _ = report.trial_result(_straight_trial(start_x=0.0, go_x=0.03), 0.0)
+    assert ok.note == "" and ok.start_offset_m == pytest.approx(0.03)
+    assert ok.scaled_path_length_nominal == pytest.approx(0.97)  # it started a little ahead
+    strict, _, _ = report.trial_result(_straight_trial(start_x=0.0, go_x=0.03), 0.0, start_tolerance_m=0.02)
+    assert strict.note == report.OFF_START
+
+
+def test_off_start_trials_are_named_in_the_problems_and_the_summary():
+    c = report.Collected()
+    session = data.SessionData(path=Path("S-1"), session_id="S-1", participant_ids=("P-AAAAAA",),
+                               trials=(_straight_trial(0.0, -0.83), _straight_trial(0.0, 0.0)), tlx=(), survey=(),
+                               plan=None, manifest=None, pose_count=82, problems=())
+    report.collect(session, report.AnalysisOptions(), c)
+    assert any("1 trial(s) started away from its planned start" in p and "set 0 t_x+ attempt 1 (0.83 m)" in p
+               for p in c.problems), c.problems
+    summary = " ".join(report._summary_lines(c, report.AnalysisOptions()))
+    assert "1 trial(s) started more than 0.05 m from their planned start" in summary
