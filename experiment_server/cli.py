@@ -118,6 +118,11 @@ def _serve_options(p: argparse.ArgumentParser, *, session_positional: bool) -> N
                    help="CURVE keys for the gateway link (needed off loopback)")
     p.add_argument("--no-record", action="store_true", help="do not write the MCAP/rerun recording")
     p.add_argument("--live", action="store_true", help="also stream the recording to a rerun viewer")
+    p.add_argument("--lsl", action="store_true",
+                   help="Lab Streaming Layer outlets (markers, CMO pose, robot state), as the study file's lsl: "
+                        "section would (its settings apply; on this PC only unless it says network: lab)")
+    p.add_argument("--foxglove", type=port_option(allow_zero=True), nargs="?", const=8765, metavar="PORT",
+                   help="serve the session live to the Foxglove app on ws://127.0.0.1:PORT (default 8765)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -299,6 +304,7 @@ def _serve(args: argparse.Namespace) -> int:
              "gateway": f"{args.gateway}:{args.gateway_command_port}"}
     recorder = NullRecorder() if args.no_record else _recorder(session, live=args.live, hosts=hosts,
                                                                clock=timebase)
+    recorder = _live_sinks(args, session, recorder, timebase, out)
     try:
         headset = HeadsetLink(link_config, tap=headset_tap(recorder), clock_ns=timebase)
     except (ConfigError, OSError) as exc:
@@ -363,6 +369,38 @@ def _interrupted(runner: Any, args: argparse.Namespace) -> str:
         return f"stopped (Ctrl-C): session {v.session_id} had ended ({v.ended_status}); the robot is stopped"
     return (f"stopped (Ctrl-C): session {v.session_id} paused in {where}, {v.completed_trials} tasks done; the robot "
             f"is stopped; resume with: comanip serve --session {v.session_id} --data {args.data}")
+
+
+def _live_sinks(args: argparse.Namespace, session: OpenSession, recorder: Any, clock: Any, out: Any) -> Any:
+    """The recorder, with the LSL outlets and the Foxglove server beside it when asked for (off the loop)."""
+    study = session.study
+    lsl = None
+    if args.lsl or study.lsl_enabled:
+        from experiment_server.recording.lsl_outlets import LslSettings
+
+        lsl = LslSettings(enabled=True, network=study.lsl_network, rate_hz=study.lsl_rate_hz)
+    if lsl is None and args.foxglove is None:
+        return recorder
+    from experiment_server.recording.live import with_live_sinks
+
+    try:
+        live = with_live_sinks(recorder, session, clock_ns=clock, lsl=lsl, version=_version(),
+                               foxglove=None if args.foxglove is None else ("127.0.0.1", args.foxglove))
+    except Exception as exc:  # noqa: BLE001 - a port in use, liblsl missing: one line, exit 2
+        recorder.close()
+        raise CliError(f"live streams: {exc}") from None
+    for sink in live.sinks:
+        out(sink.describe())
+    return live
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("comanip")
+    except PackageNotFoundError:
+        return ""
 
 
 def _loopback(host: str) -> bool:

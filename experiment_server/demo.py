@@ -48,6 +48,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--study", type=Path, default=REPO_STUDY, help="study file (default: studies/paper.yaml)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the simulated participant and its answers")
     parser.add_argument("--live", action="store_true", help="also stream the recording to a rerun viewer")
+    parser.add_argument("--lsl", action="store_true", help="the server's Lab Streaming Layer outlets (serve --lsl)")
+    parser.add_argument("--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
+                        help="the server's live Foxglove WebSocket on 127.0.0.1:PORT (serve --foxglove)")
     parser.add_argument("--realtime", action="store_true",
                         help="run the gateway and the server with --realtime (SCHED_FIFO where the system grants it)")
     parser.add_argument("--keep", action="store_true", help="keep an existing --out folder (default: start afresh)")
@@ -204,6 +207,10 @@ def run(args: argparse.Namespace) -> int:
                   "--gateway-state-port", str(state_port)]
     if args.live:
         serve_argv.append("--live")
+    if args.lsl:
+        serve_argv.append("--lsl")
+    if args.foxglove is not None:
+        serve_argv += ["--foxglove", str(args.foxglove)]
     if args.realtime:
         serve_argv.append("--realtime")
     start("server", _comanip(*serve_argv))

@@ -180,6 +180,12 @@ class Study:
     """`privacy.reason`: why the study chose `free_text` (required with it, shown to the operator)."""
     host_name: str = "label"
     """`privacy.host_name`: `label` (a digest of the host name in manifest.json) or `record` (the name)."""
+    lsl_enabled: bool = False
+    """`lsl.enabled`: Lab Streaming Layer outlets (docs/lab-integration.md); `serve --lsl` turns them on too."""
+    lsl_network: str = "machine"
+    """`lsl.network`: `machine` (this PC only, loopback) or `lab` (liblsl's own configuration)."""
+    lsl_rate_hz: float = 50.0
+    """`lsl.rate_hz`: the nominal rate of the CMO-pose and robot-state streams."""
     source: str = field(default="<study>", compare=False)
     digest: str = field(default="", compare=False)
     text: str = field(default="", compare=False, repr=False)
@@ -397,8 +403,9 @@ def _questionnaire(ctx: _Ctx, raw: Any, path: str, qid: str) -> Questionnaire:
 
 _TOP = {"study", "consent", "task_sets", "sets_per_participant", "unique_sets_across_participants", "conditions",
         "condition_order", "condition_change", "analysis", "familiarization", "timing", "completion",
-        "workspace_origin", "questionnaires", "privacy"}
-_TOP_REQUIRED = _TOP - {"unique_sets_across_participants", "workspace_origin", "condition_change", "privacy"}
+        "workspace_origin", "questionnaires", "privacy", "lsl"}
+_TOP_REQUIRED = _TOP - {"unique_sets_across_participants", "workspace_origin", "condition_change", "privacy", "lsl"}
+LSL_NETWORKS: tuple[str, ...] = ("machine", "lab")
 FREE_TEXT_CHOICES: tuple[str, ...] = ("keep", "redact")
 HOST_NAME_CHOICES: tuple[str, ...] = ("label", "record")
 
@@ -516,6 +523,13 @@ def _build(tree: Any, ctx: _Ctx) -> dict[str, Any]:
         out["free_text"] = _choice(ctx, pv["free_text"], "privacy.free_text", FREE_TEXT_CHOICES)
         out["free_text_reason"] = _str(ctx, pv["reason"], "privacy.reason", max_len=500)
         out["host_name"] = _choice(ctx, pv.get("host_name", "label"), "privacy.host_name", HOST_NAME_CHOICES)
+    if "lsl" in top:  # without it: no LSL outlets unless `serve --lsl`
+        ls = _mapping(ctx, top["lsl"], "lsl", {"enabled", "network", "rate_hz"}, set())
+        out["lsl_enabled"] = _bool(ctx, ls.get("enabled", True), "lsl.enabled")
+        out["lsl_network"] = _choice(ctx, ls.get("network", "machine"), "lsl.network", LSL_NETWORKS)
+        out["lsl_rate_hz"] = _num(ctx, ls.get("rate_hz", 50.0), "lsl.rate_hz", gt=0)
+        if out["lsl_rate_hz"] > 1000:
+            raise ctx.error("lsl.rate_hz", f"at most 1000 (the gateway's own rate is lower), got {out['lsl_rate_hz']:g}")
     return out
 
 

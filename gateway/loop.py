@@ -711,7 +711,9 @@ class RealClock:
     def __init__(self, timebase: Timebase | None = None) -> None:
         self.timebase = timebase or Timebase(1.0)
         self.speed = self.timebase.speed
-        self.now_ns = self.timebase.now_ns
+        tb = self.timebase
+        # Real time with no offset is the machine's clock itself: read it without the Timebase's frame.
+        self.now_ns = time.monotonic_ns if tb.speed == 1.0 and not tb.offset_ns else tb.now_ns
 
     def __call__(self) -> int:
         return self.now_ns()

@@ -41,6 +41,13 @@ from protocols.records import fast_init
 Clock = Callable[[], int]
 
 
+def clock_reader(clock: Clock) -> Clock:
+    """How to read a clock on every stamp: a clock object's own ``now_ns`` (the loop's RealClock or
+    SimClock, a Timebase: the same value without the object's ``__call__`` frame), else the callable."""
+    now_ns = getattr(clock, "now_ns", None)
+    return now_ns if callable(now_ns) else clock
+
+
 class SimulatedDevice(ABC):
     """What every simulated device shares: run on its own thread (`start()`), or in lockstep with a
     simulated clock (`start(threaded=False)` + the device's `step_to`); `stop()` is safe twice and
@@ -191,7 +198,7 @@ class Driver(ABC):
     what arrived without blocking. None = block on the device itself."""
 
     def __init__(self, *, clock: Clock = time.monotonic_ns) -> None:
-        self._clock = clock
+        self._clock = clock_reader(clock)
         self._lifecycle = Lifecycle.CLOSED
 
     @property

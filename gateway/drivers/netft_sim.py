@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from operator import sub
 
-from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, Status
+from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, Status, clock_reader
 from gateway.drivers.config import NetFtConfig
 from gateway.drivers.netft import NetFtSensor
 from protocols import netft as rdt
@@ -59,7 +59,7 @@ class NetFtSimulator(SimulatedDevice):
         self.dropped: list[int] = []
         self._period_ns = int(1e9 / rate_hz)
         self._host, self._port = host, port
-        self._clock = clock
+        self._clock = clock_reader(clock)
         self._sock: socket.socket | None = None
         self._readable = select.poll()
         super().__init__()

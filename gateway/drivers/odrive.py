@@ -418,12 +418,16 @@ class OdriveAxes(MotorAxes):
         faults = []
         for frame in frames:
             try:
-                self._bus.send(to_message(frame), timeout=0.005)
+                self._transmit(frame)
                 self._tx += 1
             except can.CanError as exc:
                 self._tx_errors += 1
                 faults.append(self.fault(self._channel, "tx_failed", f"0x{frame.arbitration_id:03X}: {exc}"))
         return faults
+
+    def _transmit(self, frame: oc.Frame) -> None:
+        """One frame onto the bus (raises python-can's CanError)."""
+        self._bus.send(to_message(frame), timeout=0.005)  # type: ignore[union-attr]
 
     def _drain(self, block_s: float = 0.0) -> None:
         assert self._bus is not None
@@ -512,13 +516,22 @@ class OdriveAxes(MotorAxes):
         if cfg.encoder_rate_ms and (not ax.encoder_t_ns or now - ax.encoder_t_ns > self._encoder_timeout_ns):
             faults.append(self.fault(ax.source, "encoder_stale", "no encoder estimate within encoder_timeout_s"))
         if ax.axis_error:
-            err = AxisError(ax.axis_error)
-            code = "watchdog" if err == AxisError.WATCHDOG_TIMER_EXPIRED else "axis_error"
-            extra = "".join(f", {k} error {_detail_names(k, v)}" for k, v in ax.details.items() if k != "bus_voltage_mv")
-            faults.append(self.fault(ax.source, code, f"axis error {_names(err)}{extra}"))
+            key = (ax.axis_error, *ax.details.items())  # a latched error reads the same tick after tick
+            named = _ERROR_TEXT.get(key)
+            if named is None:
+                err = AxisError(ax.axis_error)
+                code = "watchdog" if err == AxisError.WATCHDOG_TIMER_EXPIRED else "axis_error"
+                extra = "".join(f", {k} error {_detail_names(k, v)}" for k, v in ax.details.items() if k != "bus_voltage_mv")
+                if len(_ERROR_TEXT) >= 4096:
+                    _ERROR_TEXT.clear()
+                named = _ERROR_TEXT[key] = (code, f"axis error {_names(err)}{extra}")
+            faults.append(self.fault(ax.source, *named))
         elif enabled and ax.state != _CLOSED_LOOP:
             faults.append(self.fault(ax.source, "not_closed_loop", f"state {_state_name(ax.state)} while enabled"))
         return faults
+
+
+_ERROR_TEXT: dict[tuple, tuple[str, str]] = {}  # (axis error, details...) -> (fault code, detail text)
 
 
 def _names(flag: oc.IntFlag) -> str:

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import can
 from can.interfaces.virtual import VirtualBus
 
-from gateway.drivers.base import Clock, SimulatedDevice, Status
+from gateway.drivers.base import Clock, SimulatedDevice, Status, clock_reader
 from gateway.drivers.config import OdriveConfig
 from gateway.drivers.odrive import OdriveAxes, from_message, node_filters
 from protocols import odrive_can as oc
@@ -255,7 +255,7 @@ class OdriveSimulator(SimulatedDevice):
     ) -> None:
         self.channel = channel
         self.firmware = firmware
-        self._clock = clock
+        self._clock = clock_reader(clock)
         self._hb_ns = heartbeat_rate_ms * 1_000_000
         self._enc_ns = encoder_rate_ms * 1_000_000
         self._watchdog_ns = None if watchdog_timeout_s is None else int(watchdog_timeout_s * 1e9)

@@ -28,7 +28,7 @@ import socket
 import threading
 import time
 
-from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, Status
+from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, Status, clock_reader
 from gateway.drivers.config import PneumaticConfig, PneumaticSimConfig
 from gateway.drivers.pneumatic import MavlinkPressureLink
 from protocols import pneumatic as pn
@@ -59,7 +59,7 @@ class PressureControllerSim(SimulatedDevice):
         self.commands_applied = 0
         self._n = joints
         self._host, self._port = host, port
-        self._clock = clock
+        self._clock = clock_reader(clock)
         self._p = [[0.0] * 4 for _ in range(joints)]
         self._set = [[0.0] * 4 for _ in range(joints)]
         self._mode = [pn.PNEU_MODE_VENT] * joints

@@ -99,6 +99,11 @@ class LockstepOdriveAxes(OdriveAxes):
         self.simulator.start(threaded=False)  # stepped by the world
         return super()._connect()
 
+    def _transmit(self, frame: oc.Frame) -> None:
+        # The frame's copies for the channel's other ends built straight from it, as the nodes send
+        # theirs: the same fields as send(to_message(frame)) gives them, without the message between.
+        self._bus.send_frame(frame)  # type: ignore[union-attr]
+
     def _close(self) -> None:
         try:
             super()._close()
