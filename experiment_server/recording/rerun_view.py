@@ -62,7 +62,8 @@ def open_recording(recording_id: str, rrd_path: str | None, *, live: bool = Fals
         from experiment_server.recording.rerun_cli import ensure_analytics_disabled
 
         ensure_analytics_disabled()
-        rr.spawn(connect=False, port=9876)
+        # the stream's own spawn: rr.spawn() without a recording finds no global one and is ignored
+        rec.spawn(port=9876, connect=False, hide_welcome_screen=True)
         sinks.append(rr.GrpcSink("rerun+http://127.0.0.1:9876/proxy"))
     rec.set_sinks(*sinks, default_blueprint=blueprint())
     return rec
