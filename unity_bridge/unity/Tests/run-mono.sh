@@ -49,6 +49,17 @@ mapfile -t CLIENT_SRC < <(find "$PKG/Runtime/Client" -name '*.cs' | sort)
 mcs --parse "${CLIENT_SRC[@]}"
 echo "csharp: Runtime/Client parsed (${#CLIENT_SRC[@]} files; syntax only, not compiled: no UnityEngine/NetMQ here)"
 
+# The headless headset (the protocol layer on a libzmq transport; Tests/Headless~, which Unity ignores)
+# is compiled here too; its whole session against the real server runs in tests/test_unity_headless.py.
+mapfile -t HEADLESS_SRC < <(find "$HERE/Headless~" -name '*.cs' | sort)
+mcs -langversion:7 -target:exe -warnaserror+ -out:"$BUILD/HeadlessHeadset.exe" \
+    -r:"$BUILD/Comanip.Headset.Protocol.dll" -r:"$BUILD/Newtonsoft.Json.dll" -r:System.Core.dll "${HEADLESS_SRC[@]}"
+if compgen -G "/usr/lib/*/libzmq.so.5" >/dev/null || [ -f /usr/lib/libzmq.so.5 ]; then
+  echo "csharp: Tests/Headless~ compiled; its session against comanip serve runs in tests/test_unity_headless.py"
+else
+  echo "csharp: Tests/Headless~ compiled; its session test is SKIPPED: libzmq.so.5 not found (apt-get install libzmq5)"
+fi
+
 export COMANIP_VECTORS_DIR="$REPO/protocols/vectors"
 status=0
 (cd "$BUILD" && nunit-console -nologo -noshadow -xml="$BUILD/TestResult.xml" "$BUILD/Comanip.Headset.Tests.dll") \

@@ -73,9 +73,8 @@ namespace Comanip.Headset.Client
 
         private HeadsetLink _link;
         private HeadsetView _view;
-        private NetMqHeadsetTransport _transport;
+        private IHeadsetTransport _transport;
         private readonly AlignmentCollector _alignment = new AlignmentCollector();
-        private static bool _forcedDotNet;
 
         public LinkState State
         {
@@ -95,12 +94,9 @@ namespace Comanip.Headset.Client
 
         private void Awake()
         {
-            if (!_forcedDotNet)
-            {
-                // Managed sockets instead of IOCP on Windows: the known fix for editor freezes; a no-op elsewhere.
-                AsyncIO.ForceDotNet.Force();
-                _forcedDotNet = true;
-            }
+            // Before any socket exists: managed sockets instead of IOCP (Windows editor freezes) and the
+            // path that works on Android/IL2CPP players (zeromq/netmq#422).
+            NetMqHeadsetTransport.ForceManagedSockets();
             _link = new HeadsetLink(new HeadsetLinkOptions { ClientId = clientId }, MonotonicClock.NowNs);
             _view = new HeadsetView();
             _view.LiveCmoPose += pose => Place(liveCmo, pose);

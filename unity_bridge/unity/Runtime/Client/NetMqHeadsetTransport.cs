@@ -1,6 +1,5 @@
 using System;
 using System.Collections.Generic;
-using System.Text;
 using System.Threading;
 using Comanip.Headset.Protocol;
 using NetMQ;
@@ -24,8 +23,10 @@ namespace Comanip.Headset.Client
     /// socket or the link's I/O side runs on that thread; the main thread only reads the link's
     /// thread-safe side. Frames are time-stamped the moment the poller hands them over, and the
     /// server's clock pings are answered from here, so clock samples do not wait for a Unity frame.
+    /// What happens to each frame is <see cref="LinkPump"/>'s, shared with the libzmq transport the
+    /// package's tests run a whole session with (Tests/Headless).
     /// </summary>
-    public sealed class NetMqHeadsetTransport : IDisposable
+    public sealed class NetMqHeadsetTransport : IHeadsetTransport
     {
         private static readonly TimeSpan TickPeriod = TimeSpan.FromMilliseconds(5);
         private static readonly TimeSpan GoodbyeWait = TimeSpan.FromMilliseconds(300);
@@ -39,7 +40,7 @@ namespace Comanip.Headset.Client
         private DealerSocket _dealer;
         private List<byte[]> _frames = new List<byte[]>();
         private volatile bool _goodbyeRequested;
-        private bool _sentGoodbye;
+        private readonly GoodbyeSequence _goodbye = new GoodbyeSequence();
         private bool _started;
         private bool _running;
         private bool _disposed;
@@ -55,13 +56,28 @@ namespace Comanip.Headset.Client
             return Interlocked.Exchange(ref _lastError, null);
         }
 
+        private static bool _forcedDotNet;
+
+        /// <summary>
+        /// AsyncIO.ForceDotNet.Force(), once per process and before the first socket: NetMQ then uses
+        /// managed .NET sockets instead of its IOCP path, which freezes the Windows editor and does
+        /// not work on Android/IL2CPP players (zeromq/netmq#422). Harmless where it is not needed.
+        /// </summary>
+        public static void ForceManagedSockets()
+        {
+            if (_forcedDotNet)
+                return;
+            AsyncIO.ForceDotNet.Force();
+            _forcedDotNet = true;
+        }
+
         public NetMqHeadsetTransport(HeadsetLink link, HeadsetEndpoint endpoint)
         {
             _link = link;
             _endpoint = endpoint;
         }
 
-        /// <summary>Open the sockets and start the poller thread. Call AsyncIO.ForceDotNet.Force() once before.</summary>
+        /// <summary>Open the sockets and start the poller thread. Call <see cref="ForceManagedSockets"/> once before (ComanipHeadsetClient does in Awake).</summary>
         public void Start()
         {
             if (_started)
@@ -128,15 +144,7 @@ namespace Comanip.Headset.Client
             try
             {
                 while (e.Socket.TryReceiveMultipartBytes(ref _frames))
-                {
-                    long rx = MonotonicClock.NowNs();
-                    if (_frames.Count != 2)
-                    {
-                        _link.StreamInbox.Reject(RejectReasons.Malformed, "expected [topic, envelope], got " + _frames.Count + " frames");
-                        continue;
-                    }
-                    _link.OnStreamFrame(Encoding.UTF8.GetString(_frames[0]), _frames[1], rx);
-                }
+                    LinkPump.StreamMessage(_link, _frames, MonotonicClock.NowNs());
             }
             catch (Exception exc)
             {
@@ -150,13 +158,7 @@ namespace Comanip.Headset.Client
             {
                 while (e.Socket.TryReceiveMultipartBytes(ref _frames))
                 {
-                    long rx = MonotonicClock.NowNs();
-                    if (_frames.Count != 1)
-                    {
-                        _link.RequestInbox.Reject(RejectReasons.Malformed, "expected one frame, got " + _frames.Count);
-                        continue;
-                    }
-                    _link.OnRequestFrame(_frames[0], rx);
+                    LinkPump.RequestMessage(_link, _frames, MonotonicClock.NowNs());
                     Flush(); // a clock_pong leaves at once, not at the next tick
                 }
             }
@@ -173,17 +175,9 @@ namespace Comanip.Headset.Client
                 long now = MonotonicClock.NowNs();
                 if (_goodbyeRequested)
                 {
-                    if (!_sentGoodbye)
-                    {
-                        _sentGoodbye = true;
-                        if (!_link.Goodbye("application quit"))
-                            _goodbyeDone.Set(); // not connected: nobody to tell
-                        Flush();
-                    }
-                    else if (_link.GoodbyeAcked)
-                    {
-                        _goodbyeDone.Set();
-                    }
+                    if (_goodbye.Step(_link, "application quit"))
+                        _goodbyeDone.Set(); // acked, or not connected: nobody to tell
+                    Flush();
                     return;
                 }
                 _link.Tick(now);
@@ -197,13 +191,7 @@ namespace Comanip.Headset.Client
 
         private void Flush()
         {
-            byte[] frame;
-            while (_link.TryTakeOutgoing(out frame))
-                if (!_dealer.TrySendFrame(TimeSpan.Zero, frame))
-                {
-                    SendsDropped++;
-                    _link.OnSendFailed(MonotonicClock.NowNs());
-                }
+            SendsDropped += LinkPump.Flush(_link, frame => _dealer.TrySendFrame(TimeSpan.Zero, frame), MonotonicClock.NowNs);
         }
 
         /// <summary>
