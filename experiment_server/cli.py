@@ -378,7 +378,8 @@ def _live_sinks(args: argparse.Namespace, session: OpenSession, recorder: Any, c
     if args.lsl or study.lsl_enabled:
         from experiment_server.recording.lsl_outlets import LslSettings
 
-        lsl = LslSettings(enabled=True, network=study.lsl_network, rate_hz=study.lsl_rate_hz)
+        lsl = LslSettings(enabled=True, network=study.lsl_network, rate_hz=study.lsl_rate_hz,
+                          wait_for_recorder_s=study.lsl_wait_for_recorder_s)
     if lsl is None and args.foxglove is None:
         return recorder
     from experiment_server.recording.live import with_live_sinks

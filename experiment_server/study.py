@@ -186,6 +186,9 @@ class Study:
     """`lsl.network`: `machine` (this PC only, loopback) or `lab` (liblsl's own configuration)."""
     lsl_rate_hz: float = 50.0
     """`lsl.rate_hz`: the nominal rate of the CMO-pose and robot-state streams."""
+    lsl_wait_for_recorder_s: float = 0.0
+    """`lsl.wait_for_recorder_s`: before the session's first step, wait this long for LabRecorder
+    (a consumer of the marker stream), so it has every marker from the first."""
     source: str = field(default="<study>", compare=False)
     digest: str = field(default="", compare=False)
     text: str = field(default="", compare=False, repr=False)
@@ -524,7 +527,8 @@ def _build(tree: Any, ctx: _Ctx) -> dict[str, Any]:
         out["free_text_reason"] = _str(ctx, pv["reason"], "privacy.reason", max_len=500)
         out["host_name"] = _choice(ctx, pv.get("host_name", "label"), "privacy.host_name", HOST_NAME_CHOICES)
     if "lsl" in top:  # without it: no LSL outlets unless `serve --lsl`
-        ls = _mapping(ctx, top["lsl"], "lsl", {"enabled", "network", "rate_hz"}, set())
+        ls = _mapping(ctx, top["lsl"], "lsl", {"enabled", "network", "rate_hz", "wait_for_recorder_s"}, set())
+        out["lsl_wait_for_recorder_s"] = _num(ctx, ls.get("wait_for_recorder_s", 0.0), "lsl.wait_for_recorder_s", ge=0)
         out["lsl_enabled"] = _bool(ctx, ls.get("enabled", True), "lsl.enabled")
         out["lsl_network"] = _choice(ctx, ls.get("network", "machine"), "lsl.network", LSL_NETWORKS)
         out["lsl_rate_hz"] = _num(ctx, ls.get("rate_hz", 50.0), "lsl.rate_hz", gt=0)
