@@ -1,0 +1,198 @@
+"""LSL outlets: real pylsl inlets on loopback receive a demo session's markers and streams, and each
+marker's LSL timestamp, mapped through the offset the MCAP records, is its MCAP message's log time.
+
+liblsl is configured for this machine only (experiment_server/recording/lsl_outlets.py
+LOOPBACK_CONFIG) in this process and in the server's: no discovery packet leaves loopback.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pylsl
+import pytest
+from mcap.reader import make_reader
+
+from experiment_server.recording.lsl_outlets import (CMO_CHANNELS, CMO_STREAM, MARKER_STREAM, STATE_CHANNELS,
+                                                     STATE_STREAM, LslOutlets, LslSettings, MarkerBuilder,
+                                                     configure_lsl)
+from experiment_server.session import TrialEnd, TrialStart
+from experiment_server.sessions import create_session, open_db, utc_now
+from experiment_server.study import StudyError, load_study, load_study_text
+from experiment_server.participants import new_participant_id
+from protocols.codec import Encoder
+from experiment_server.testing.stack import REALTIME
+from test_session_integration import SPEED
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "studies" / "paper.yaml"
+
+configure_lsl("machine")
+
+
+def _session(tmp_path: Path):
+    study = load_study(PAPER)
+    db = open_db(tmp_path)
+    db.bind_study(study.name)
+    pid = new_participant_id()
+    db.add_participant(pid, study.name, utc_now())
+    return db, create_session(db, tmp_path, study, pid)
+
+
+def test_the_lsl_section_of_the_study_file() -> None:
+    text = PAPER.read_text(encoding="utf-8")
+    off = load_study_text(text)
+    assert not off.lsl_enabled and off.lsl_network == "machine"
+    on = load_study_text(text + "\nlsl:\n  enabled: true\n  rate_hz: 100\n")
+    assert on.lsl_enabled and on.lsl_rate_hz == 100 and on.lsl_network == "machine"
+    with pytest.raises(StudyError, match="lsl.network"):
+        load_study_text(text + "\nlsl:\n  network: internet\n")
+
+
+def test_markers_keep_no_free_text_unless_the_study_does() -> None:
+    enc = Encoder()
+    note = enc.message("operator_action", {"action": "note", "args": {"text": "[redacted]"}, "ok": True, "reason": ""})
+    abort = TrialEnd(0, 2, 1, "aborted", 10, reason="operator_abort: she sneezed")
+    redacting, keeping = MarkerBuilder(keep_free_text=False), MarkerBuilder(keep_free_text=True)
+    [(_, m)] = redacting.message(5, "session", note)
+    assert m["event"] == "note" and "args" not in m and m["topic"] == "/session/operator_action"
+    [(_, m)] = keeping.message(5, "session", note)
+    assert m["args"] == {"text": "[redacted]"}
+    redacting.record(10, "trial_end", abort)
+    keeping.record(10, "trial_end", abort)
+    assert redacting.take_pending(11)[0][1]["reason"] == "operator_abort"
+    assert keeping.take_pending(11)[0][1]["reason"] == "operator_abort: she sneezed"
+
+
+def test_a_record_marker_takes_its_steps_message_time() -> None:
+    enc = Encoder()
+    b = MarkerBuilder(keep_free_text=False)
+    change = enc.message("session_event", {"event": "state_changed", "state": "task_go",
+                                           "detail": {"from": "task_pause", "to": "task_go"}})
+    b.message(1_000, "session", change)
+    [(t, go)] = b.record(1_050, "trial_begin", TrialStart(0, 3, "t_x+", 1, "B", 990, (1.0, 0.0, 0.0), (0.0, 0.0), None))
+    assert (t, go["event"], go["seq"], go["task_index"]) == (1_000, "go", change.seq, 3)
+    assert b.record(2_000, "trial_end", TrialEnd(0, 3, 1, "completed", 2_000)) == []  # held for its step's message
+    after = enc.message("session_event", {"event": "state_changed", "state": "task_pause",
+                                          "detail": {"from": "task_go", "to": "task_pause"}})
+    out = b.message(2_010, "session", after)
+    assert [(t, m["event"], m["seq"]) for t, m in out][:2] == [(2_010, "task_completed", after.seq),
+                                                              (2_010, "state", after.seq)]
+
+
+def test_outlets_describe_themselves_and_keep_their_source_ids(tmp_path: Path) -> None:
+    db, session = _session(tmp_path)
+    try:
+        first = LslOutlets(session, LslSettings(True, "machine", 50.0), clock_ns=time.monotonic_ns, version="t")
+        first.open()
+        try:
+            streams = {s.name(): s for s in pylsl.resolve_byprop("source_id", first.source_id(MARKER_STREAM), 1, 10)
+                       + pylsl.resolve_byprop("source_id", first.source_id(CMO_STREAM), 1, 10)
+                       + pylsl.resolve_byprop("source_id", first.source_id(STATE_STREAM), 1, 10)}
+            assert set(streams) == {MARKER_STREAM, CMO_STREAM, STATE_STREAM}
+            inlet = pylsl.StreamInlet(streams[STATE_STREAM])
+            info = inlet.info(timeout=10)
+            assert info.nominal_srate() == 50.0 and info.channel_count() == len(STATE_CHANNELS)
+            assert info.get_channel_labels() == [c[0] for c in STATE_CHANNELS]
+            assert info.get_channel_units() == [c[1] for c in STATE_CHANNELS]
+            meta = info.desc().child("comanip")
+            assert meta.child_value("session_id") == session.session_id
+            assert meta.child_value("participant_id") == session.participant_id
+            assert meta.child_value("study_sha256") == session.row.study_sha256
+            cmo = pylsl.StreamInlet(streams[CMO_STREAM]).info(timeout=10)
+            assert cmo.get_channel_labels() == [c[0] for c in CMO_CHANNELS]
+            assert streams[MARKER_STREAM].channel_format() == pylsl.cf_string
+            assert streams[MARKER_STREAM].nominal_srate() == pylsl.IRREGULAR_RATE
+            inlet.close_stream()
+        finally:
+            first.close()
+        # The same session served again (a restart): the same source ids, so LabRecorder reconnects.
+        again = LslOutlets(session, LslSettings(True, "machine", 50.0), clock_ns=time.monotonic_ns)
+        assert [again.source_id(s) for s in (MARKER_STREAM, CMO_STREAM, STATE_STREAM)] == \
+            [first.source_id(s) for s in (MARKER_STREAM, CMO_STREAM, STATE_STREAM)]
+        assert first.source_id(MARKER_STREAM) == f"comanip/{session.session_id}/{MARKER_STREAM}"
+    finally:
+        db.close()
+
+
+def _mcap(path: Path) -> tuple[int, dict[tuple[str, int], int]]:
+    """The LSL offset recorded in the MCAP and {(topic, envelope seq): log time} of the marker sources."""
+    offsets, log_times = [], {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(
+                topics=["/clock_offset", "/session/session_event", "/session/operator_action", "/task_goal"]):
+            env = json.loads(message.data)
+            if channel.topic == "/clock_offset":
+                if env["payload"]["peer"] == "lsl":
+                    offsets.append(env["payload"]["offset_ns"])
+            else:
+                log_times[(channel.topic, env["seq"])] = message.log_time
+    assert len(offsets) == 1, offsets  # one run of the server, one offset
+    return offsets[0], log_times
+
+
+def test_markers_of_a_demo_session_map_onto_the_mcap_within_1_ms(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    study = tmp_path / "study.yaml"  # the paper's, with the server waiting for this test's inlet (as for LabRecorder)
+    study.write_text(PAPER.read_text(encoding="utf-8") + "\nlsl:\n  enabled: false\n  wait_for_recorder_s: 120\n",
+                     encoding="utf-8")
+    proc = subprocess.Popen([sys.executable, "-m", "comanip", "demo", "--sets", "1", "--out", str(out), "--lsl",
+                             "--study", str(study),
+                             "--speed", f"{SPEED:g}", *(["--realtime"] if REALTIME else [])],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    markers: list[tuple[float, dict]] = []
+    cmo: list[tuple[float, list[float]]] = []
+    inlets: dict[str, pylsl.StreamInlet] = {}
+    try:
+        deadline = time.monotonic() + 120
+        while len(inlets) < 2 and time.monotonic() < deadline and proc.poll() is None:
+            for name in (MARKER_STREAM, CMO_STREAM):
+                if name not in inlets:
+                    found = pylsl.resolve_byprop("name", name, 1, 0.5)
+                    if found:
+                        inlets[name] = pylsl.StreamInlet(found[0], max_buflen=600)
+                        inlets[name].open_stream(timeout=10)
+        assert len(inlets) == 2, "the demo's LSL streams were not found on loopback"
+
+        def drain(timeout: float) -> None:
+            while (got := inlets[MARKER_STREAM].pull_sample(timeout=timeout))[0] is not None:
+                markers.append((got[1], json.loads(got[0][0])))
+                timeout = 0.0
+            chunk, stamps = inlets[CMO_STREAM].pull_chunk(timeout=0.0)
+            cmo.extend(zip(stamps, chunk))
+
+        while proc.poll() is None:
+            drain(0.2)
+        drain(1.0)
+        output = proc.stdout.read() if proc.stdout else ""
+        assert proc.returncode == 0, output[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for inlet in inlets.values():
+            inlet.close_stream()
+
+    [folder] = list((out / "data" / "sessions").iterdir())
+    offset_ns, log_times = _mcap(folder / "session.mcap")
+    events = [m["event"] for _, m in markers]
+    assert {"session_started", "set_begin", "set_end", "goal_shown", "tlx_start", "tlx_end", "survey_start", "survey_end"} <= set(events), \
+        [(m["event"], m.get("to")) for _, m in markers]
+    for ts, marker in markers:
+        log_time = log_times[(marker["topic"], marker["seq"])]
+        assert abs(round(ts * 1e9) - offset_ns - log_time) < 1_000_000, (marker, ts, log_time)
+    # Every attempt of trials.csv has its go and its end, with set, task and attempt.
+    with open(folder / "tables" / "trials.csv", newline="") as f:
+        trials = {(int(r["set_index"]), int(r["task_index"]), int(r["attempt"])): r["status"] for r in csv.DictReader(f)}
+    key = lambda m: (m["set_index"], m["task_index"], m["attempt"])  # noqa: E731
+    assert {key(m) for _, m in markers if m["event"] == "go"} == set(trials)
+    assert {key(m): m["event"].removeprefix("task_") for _, m in markers
+            if m["event"] in ("task_completed", "task_aborted")} == trials
+    assert sum(status == "completed" for status in trials.values()) == 8
+    assert len(cmo) > 100 and all(len(sample) == len(CMO_CHANNELS) for _, sample in cmo)
+    assert all(b[0] > a[0] for a, b in zip(cmo, cmo[1:]))  # stamped by the gateway's clock, in order
