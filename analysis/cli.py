@@ -28,6 +28,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start-tolerance", type=float, default=START_TOLERANCE_M, metavar="M",
                         help="flag trials whose CMO at go is further than M metres from the planned start "
                              f"(default {START_TOLERANCE_M:g}: the paper study's completion tolerance)")  # fmt: skip
+    parser.add_argument("--xdf", type=Path, metavar="FILE",
+                        help="an XDF file (LabRecorder) of the same sessions: cut each of its streams per trial "
+                             "into tables/xdf_<stream>.csv beside trials.csv (docs/lab-integration.md)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,7 +59,17 @@ def run(args: argparse.Namespace) -> int:
         return 2
     for line in result.problems:
         print(f"skipped/partial: {line}", file=sys.stderr)
-    for path in result.written:
+    written = list(result.written)
+    if args.xdf is not None:
+        from analysis.data import find_sessions
+        from analysis.xdf import XdfError, cut_xdf
+
+        try:
+            written += cut_xdf(args.xdf, find_sessions(args.sessions)[0], Path(args.out) / "tables")
+        except (XdfError, OSError) as exc:
+            print(f"comanip analyze: --xdf: {exc}", file=sys.stderr)
+            return 2
+    for path in written:
         print(f"wrote {path}")
     print(f"analysed {result.sessions_used} session(s); report: {Path(args.out) / 'report.html'}")
     return 0

@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("experiment_server.recording.replay_cli", "rebuild a session's rerun recording from its MCAP and open or write it"),
     "recover": ("experiment_server.recording.recover_cli", "salvage an MCAP file whose writer was killed"),
     "analyze": ("analysis.cli", "compute the paper's metrics, tables and figures from recorded sessions"),
+    "simulate": ("comanip.simulate", "simulated participants through a study file on the co-simulation, as session folders"),
 }
 
 

@@ -69,6 +69,27 @@ def _field_slices(kind: type[mav.MAVLink_message]) -> tuple[tuple[str, int, int,
 
 
 _SLICES = {kind.id: _field_slices(kind) for kind in mav.mavlink_map.values()}
+
+
+def _field_reader(kind: type[mav.MAVLink_message]) -> Any:
+    """``values -> {field: value}`` of a kind, from its slices: a scalar as it unpacks, an array as a
+    list, a char array without its trailing NULs (what the generic loop over the slices gives, built
+    once per kind instead of deciding per field and frame)."""
+    slices = _SLICES[kind.id]
+    if all(n == 1 and not chars for _, _, n, chars in slices):
+        names = tuple(name for name, _, _, _ in slices)
+        order = [i for _, i, _, _ in slices]
+        if order == list(range(len(order))):
+            return lambda values: dict(zip(names, values))
+
+    def read(values: tuple[Any, ...]) -> dict[str, Any]:
+        return {name: values[i].rstrip(b"\x00") if chars else values[i] if n == 1 else list(values[i:i + n])
+                for name, i, n, chars in slices}
+    return read
+
+
+_READERS = {kind.id: _field_reader(kind) for kind in mav.mavlink_map.values()}
+_CRC_EXTRA = {kind.id: bytes((kind.crc_extra,)) for kind in mav.mavlink_map.values()}
 #: What pymavlink's message constructors store besides the fields (the same for every message of a kind).
 _BOOKKEEPING = {kind.id: {"_fieldnames": kind.fieldnames, "_type": kind.msgname, "_instances": None,
                           "_instance_field": kind.instance_field, "_instance_offset": kind.instance_offset}
@@ -226,7 +247,7 @@ class PneumaticCodec:
         msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
         kind = mav.mavlink_map.get(msg_id)
         if kind is not None:
-            crc = _x25(frame[1:_HEADER_LEN + length] + bytes((kind.crc_extra,)))
+            crc = _x25(frame[1:_HEADER_LEN + length] + _CRC_EXTRA[msg_id])
             if crc != int.from_bytes(frame[_HEADER_LEN + length:_HEADER_LEN + length + 2], "little"):
                 s.crc_errors += 1
                 return None
@@ -286,6 +307,5 @@ class PneumaticCodec:
         attrs.update(_BOOKKEEPING[kind.id])
         attrs.update(_header=header, _payload=msgbuf[6:end], _msgbuf=msgbuf, _crc=int.from_bytes(frame[end:end + 2], "little"),
                      _signed=True, _link_id=frame[-13])
-        for name, i, n, chars in _SLICES[kind.id]:
-            attrs[name] = values[i].rstrip(b"\x00") if chars else values[i] if n == 1 else list(values[i:i + n])
+        attrs.update(_READERS[kind.id](values))
         return message

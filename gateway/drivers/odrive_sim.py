@@ -118,10 +118,18 @@ class SimulatorBus(VirtualBus):
                 pass
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        msg, filtered = super()._recv_internal(timeout)
-        if msg is None and getattr(self.queue, "signal_fd", None) is not None:
+        rx = self.queue
+        if timeout == 0.0:  # a poll: the queue's head if there is one, without Queue.get's Empty exception
+            self._check_if_open()
+            with rx.mutex:
+                msg = rx.queue.popleft() if rx.queue else None
+                if msg is not None and rx.maxsize:
+                    rx.not_full.notify()
+        else:
+            msg, _ = super()._recv_internal(timeout)
+        if msg is None and getattr(rx, "signal_fd", None) is not None:
             self._unsignal()
-        return msg, filtered
+        return msg, False
 
     def shutdown(self) -> None:
         fd = getattr(self.queue, "signal_fd", None)
@@ -150,13 +158,20 @@ class SimulatorBus(VirtualBus):
                 continue
             copy = _message(timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, self.channel_id,
                             dlc, bytearray(data), is_fd, bus_queue is not self.queue, bitrate_switch, error_state_indicator)
-            try:
-                bus_queue.put(copy, block=True, timeout=timeout)
-            except queue.Full:
-                all_sent = False
-            else:
-                if getattr(bus_queue, "signal_fd", None) is not None:
-                    self._signal(bus_queue)
+            if bus_queue.maxsize:
+                try:
+                    bus_queue.put(copy, block=True, timeout=timeout)
+                except queue.Full:
+                    all_sent = False
+                    continue
+            else:  # unbounded (the virtual bus's default): what put() does, its notify only when someone waits
+                with bus_queue.mutex:
+                    bus_queue.queue.append(copy)
+                    bus_queue.unfinished_tasks += 1
+                    if bus_queue.not_empty._waiters:  # type: ignore[attr-defined]
+                        bus_queue.not_empty.notify()
+            if getattr(bus_queue, "signal_fd", None) is not None:
+                self._signal(bus_queue)
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
 

@@ -117,6 +117,23 @@ class LockstepOdriveAxes(OdriveAxes):
             self.simulator.step_to(self._clock())
         super()._drain(0.0)
 
+    def _receive(self, timeout: float = 0.0) -> None:
+        # Every frame queued for this end at once (the nodes are stepped, never waited for), through
+        # the bus's own receive filters, as recv(timeout=0) one by one until None would give them.
+        bus = self._bus
+        if bus is None:
+            return
+        try:
+            frames = bus.pending()  # type: ignore[attr-defined]
+        except can.CanError as exc:
+            self._events.append(self.fault(self._channel, "bus_error", str(exc)))
+            return
+        matches = bus._matches_filters
+        take = self._take
+        for msg in frames:
+            if matches(msg):
+                take(msg)
+
 
 # -- Net F/T boxes in lockstep ----------------------------------------------------------------
 
