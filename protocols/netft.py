@@ -142,9 +142,9 @@ class Calibration:
         f = self.counts_per_force / FORCE_UNITS[self.force_units]
         t = self.counts_per_torque / TORQUE_UNITS[self.torque_units]
         fx, fy, fz, tx, ty, tz = wrench
-        raw = tuple(round(v * s) for v, s in zip((fx, fy, fz, tx, ty, tz), (f, f, f, t, t, t)))
+        raw = (round(fx * f), round(fy * f), round(fz * f), round(tx * t), round(ty * t), round(tz * t))
         for value in raw:
-            if not -(2**31) <= value < 2**31:
+            if not -2147483648 <= value < 2147483648:  # int32
                 raise ValueError(f"wrench {wrench} exceeds the int32 count range of this calibration")
         return raw  # type: ignore[return-value]
 

@@ -97,7 +97,7 @@ class SimOperator:
         self._inside_ns: int | None = None
         self._path = 0.0
         self._path_at_entry = 0.0
-        self._prev_xy: np.ndarray | None = None
+        self._prev_xy: tuple[float, float] | None = None
 
     @property
     def done(self) -> bool:
@@ -155,16 +155,19 @@ class SimOperator:
         self._goal = Pose(base.position + np.array([dx, dy, 0.0]), self._start.quaternion)
         self._inside_ns = None
         self._path = 0.0
-        self._prev_xy = self._cmo().position[:2].copy()
+        x, y, _ = self._cmo().xyz
+        self._prev_xy = (x, y)
         self._enter("task", now)
 
     def _watch_task(self, now: int) -> None:
         p = self.plan
         assert self._goal is not None and self._prev_xy is not None
-        xy = self._cmo().position[:2]
-        self._path += float(np.hypot(*(xy - self._prev_xy)))
-        self._prev_xy = xy.copy()
-        inside = math.hypot(*(xy - self._goal.position[:2])) <= p.completion_tol_m
+        x, y, _ = self._cmo().xyz  # on floats: this runs on every simulated tick
+        px, py = self._prev_xy
+        self._path += math.hypot(x - px, y - py)
+        self._prev_xy = (x, y)
+        gx, gy, _ = self._goal.xyz
+        inside = math.hypot(x - gx, y - gy) <= p.completion_tol_m
         if inside and self._inside_ns is None:
             self._inside_ns, self._path_at_entry = now, self._path
         elif not inside:
