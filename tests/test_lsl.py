@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pylsl
 import pytest
 from mcap.reader import make_reader
@@ -28,6 +29,7 @@ from experiment_server.participants import new_participant_id
 from protocols.codec import Encoder
 from experiment_server.testing.stack import REALTIME
 from test_session_integration import SPEED
+from test_xdf import stream_xml, write_xdf
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "studies" / "paper.yaml"
@@ -166,6 +168,7 @@ def test_markers_of_a_demo_session_map_onto_the_mcap_within_1_ms(tmp_path: Path)
             chunk, stamps = inlets[CMO_STREAM].pull_chunk(timeout=0.0)
             cmo.extend(zip(stamps, chunk))
 
+        marker_xml = inlets[MARKER_STREAM].info(timeout=10).as_xml()
         while proc.poll() is None:
             drain(0.2)
         drain(1.0)
@@ -196,3 +199,35 @@ def test_markers_of_a_demo_session_map_onto_the_mcap_within_1_ms(tmp_path: Path)
     assert sum(status == "completed" for status in trials.values()) == 8
     assert len(cmo) > 100 and all(len(sample) == len(CMO_CHANNELS) for _, sample in cmo)
     assert all(b[0] > a[0] for a, b in zip(cmo, cmo[1:]))  # stamped by the gateway's clock, in order
+
+    # LabRecorder on another PC: its clock 1000 s ahead; an eye tracker at 60 Hz beside the session's streams.
+    shift, first, last = 1000.0, cmo[0][0], cmo[-1][0]
+    eye_t = [first + i / 60 for i in range(int((last - first) * 60))]
+    write_xdf(tmp_path / "lab.xdf", [
+        {"xml": marker_xml, "fmt": "string", "stamps": [t + shift for t, _ in markers],
+         "samples": [[json.dumps(m)] for _, m in markers]},
+        {"xml": stream_xml("EyeTracker", "Gaze", ["pupil_mm"], 60.0, "double64"), "fmt": "double64",
+         "stamps": [t + shift for t in eye_t], "samples": [[t] for t in eye_t]}])
+    analysed = subprocess.run([sys.executable, "-m", "comanip", "analyze", str(folder), "--out", str(tmp_path / "an"),
+                               "--xdf", str(tmp_path / "lab.xdf")], capture_output=True, text=True, cwd=ROOT,
+                              timeout=600)
+    assert analysed.returncode == 0, analysed.stderr[-3000:]
+    with open(tmp_path / "an" / "tables" / "xdf_streams.csv", newline="") as f:
+        [summary] = list(csv.DictReader(f))
+    assert summary["method"] == "markers" and int(summary["markers_used"]) == len(markers)
+    assert float(summary["marker_spread_ms"]) < 1.0
+    with open(tmp_path / "an" / "tables" / "xdf_EyeTracker.csv", newline="") as f:
+        gaze = list(csv.DictReader(f))
+    with open(folder / "tables" / "trials.csv", newline="") as f:
+        windows = {(int(r["set_index"]), int(r["task_index"]), int(r["attempt"])):
+                   (int(r["go_ns"]), int(r["completed_ns"] or r["ended_ns"])) for r in csv.DictReader(f)}
+    eye = np.array(eye_t)
+    for key, (go_ns, end_ns) in windows.items():
+        rows = [r for r in gaze if (int(r["set_index"]), int(r["task_index"]), int(r["attempt"])) == key]
+        # The eye samples whose own LSL time (their value) falls in the attempt, the window mapped by the MCAP's offset.
+        lo, hi = (go_ns + offset_ns) / 1e9, (end_ns + offset_ns) / 1e9
+        expected = int(((eye >= lo) & (eye <= hi)).sum())
+        assert abs(len(rows) - expected) <= 1, (key, len(rows), expected)
+        for r in rows:
+            assert float(r["t_from_go_s"]) >= 0 and r["status"] == trials[key]
+            assert float(r["pupil_mm"]) - float(r["t_from_go_s"]) == pytest.approx(lo, abs=1e-3)
