@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from mcap.reader import make_reader
 from websockets.sync.client import connect
 
 from experiment_server.recording import SessionRecorder
-from experiment_server.recording.foxglove_live import TOPICS, FoxgloveLive
+from experiment_server.recording.foxglove_live import LAYOUT_FILE, TOPICS, FoxgloveLive, layout_json
 from experiment_server.recording.live import LiveSinks
 from experiment_server.recording.scene import CMO_SIZE, SCENE_EVERY_NS, Workspace
 from experiment_server.recording.topics import FOXGLOVE_SCENE
@@ -159,3 +160,13 @@ def test_the_live_server_advertises_the_mcaps_channels_and_sends_poses(tmp_path:
     finally:
         tee.close()
     assert sink.failed is None
+
+
+def test_the_shipped_layout_is_the_generated_one_and_names_recorded_topics(tmp_path: Path) -> None:
+    shipped = (Path(__file__).resolve().parents[1] / LAYOUT_FILE).read_text(encoding="utf-8")
+    assert shipped == layout_json(), f"regenerate {LAYOUT_FILE} from experiment_server.recording.foxglove_live.layout_json()"
+    channels, _ = _mcap_channels(tmp_path, n_states=10)
+    text = json.dumps(json.loads(shipped))
+    named = set(re.findall(r'"(/[a-z_/]+?)(?:\.[a-z_.]+)?"', text))
+    assert named and named <= set(channels) | {"/session/session_event"}, named - set(channels)
+    assert {"/foxglove/scene", "/foxglove/cmo_pose", "/session_state"} <= named

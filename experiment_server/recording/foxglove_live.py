@@ -137,3 +137,45 @@ class FoxgloveLive(LiveSink):
         for channel in self._channels.values():
             channel.close()
         self._channels.clear()
+
+
+LAYOUT_FILE = "docs/foxglove-layout.json"
+GATEWAY_STATE = topic_for("gateway", "gateway_state", "in")
+
+
+def layout_json() -> str:
+    """The Foxglove layout shipped as docs/foxglove-layout.json (foxglove-sdk's layout model, version 1):
+    the 3D panel on the scene, tf and poses; plots of the CMO against the goal and, from a recording, the
+    arm displacement and the participant's force; the session's states over time and its latest event."""
+    import foxglove.layouts as fl
+
+    def series(path: str, label: str) -> Any:
+        return fl.PlotSeries(value=path, label=label, timestamp_method="receiveTime")
+
+    three = fl.ThreeDeePanel(title="Workspace", config=fl.ThreeDeeConfig(
+        follow_tf="world", topics={
+            FOXGLOVE_SCENE: fl.BaseRendererSceneUpdateTopicSettings(visible=True),
+            FOXGLOVE_CMO: fl.BaseRendererPoseTopicSettings(visible=True, type="axis", axis_scale=0.3),
+            FOXGLOVE_GOAL: fl.BaseRendererPoseTopicSettings(visible=True, type="axis", axis_scale=0.3),
+            FOXGLOVE_BASE: fl.BaseRendererPoseTopicSettings(visible=True, type="axis", axis_scale=0.3)}))
+    cmo = fl.PlotPanel(title="CMO and goal (m, world)", config=fl.PlotConfig(paths=[
+        series(f"{FOXGLOVE_CMO}.pose.position.x", "CMO x"), series(f"{FOXGLOVE_CMO}.pose.position.y", "CMO y"),
+        series(f"{FOXGLOVE_GOAL}.pose.position.x", "goal x"), series(f"{FOXGLOVE_GOAL}.pose.position.y", "goal y")],
+        show_legend=True))
+    arm = fl.PlotPanel(title="Arm displacement (m) and force (N): recordings", config=fl.PlotConfig(paths=[
+        series(f"{GATEWAY_STATE}.payload.arm_displacement.x", "dp x"),
+        series(f"{GATEWAY_STATE}.payload.arm_displacement.y", "dp y"),
+        series(f"{GATEWAY_STATE}.payload.human_force.x", "human Fx"),
+        series(f"{GATEWAY_STATE}.payload.human_force.y", "human Fy")], show_legend=True))
+    states = fl.StateTransitionsPanel(title="Session state", config=fl.StateTransitionsConfig(paths=[
+        fl.StateTransitionsSeries(value="/session_state.payload.state", label="state", timestamp_method="receiveTime"),
+        fl.StateTransitionsSeries(value="/session_state.payload.task_index", label="task",
+                                  timestamp_method="receiveTime")]))
+    events = fl.RawMessagesPanel(title="Session log", config=fl.RawMessagesConfig(
+        topic_path="/session/session_event.payload", expansion="all"))
+    right = fl.SplitContainer(direction="column", items=[
+        fl.SplitItem(content=cmo), fl.SplitItem(content=arm), fl.SplitItem(content=states),
+        fl.SplitItem(content=events)])
+    layout = fl.Layout(content=fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=3, content=three), fl.SplitItem(proportion=2, content=right)]))
+    return json.dumps(json.loads(layout.to_json()), indent=2) + "\n"
