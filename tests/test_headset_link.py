@@ -326,18 +326,22 @@ def test_a_cached_message_the_stream_has_not_carried_for_a_second_is_sent_again(
             seen: list[tuple[str, int]] = []
             pump.until(lambda: seen.extend(received()) or ("session_state", state.seq) in seen, "the state")
             before = link.stats().lvc_replays
-            for _ in range(99):  # 0.99 s of a 100 Hz pose stream: nothing is due yet
-                now[0] += 10_000_000
+            # 0.99 s of a pose stream: nothing is due yet. Nine poses, not a 100 Hz stream's 99: all
+            # of them and the refresh fit under the stream's SNDHWM (16) however late libzmq's I/O
+            # thread sends them on a busy machine, so the refresh itself cannot be dropped here.
+            for _ in range(9):
+                now[0] += 110_000_000
                 link.publish("cmo_pose", pose_in_frame(0.3, 0.1, 0.9, yaw=0.2))
                 link.poll(0)
-            seen = [m for m in received() if m[0] == "session_state"]
-            assert seen == [] and link.stats().lvc_replays == before
+            after_loop = received()
+            assert [m for m in after_loop if m[0] == "session_state"] == [] and link.stats().lvc_replays == before
             now[0] += 10_000_000  # 1 s since the state was sent
             link.poll(0)
             again: list[tuple[str, int]] = []
             pump.until(lambda: again.extend(received()) or ("session_state", state.seq) in again, "the state again")
             assert [m for m in again if m[0] == "session_state"] == [("session_state", state.seq)]  # same seq
-            assert "cmo_pose" not in {m[0] for m in again}  # it streams: never due
+            poses = [seq for topic, seq in after_loop + again if topic == "cmo_pose"]
+            assert len(poses) == len(set(poses))  # it streams, so it is never due: no pose came twice
             assert link.stats().lvc_replays == before + 1
         finally:
             sub.close(0)
