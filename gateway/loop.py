@@ -878,7 +878,8 @@ class RunStats:
 class _SlackCollector:
     """Garbage collection only where it cannot pause a tick: automatic collection is off (and
     everything alive at start-up frozen out of it), and the slack after a tick collects the
-    youngest generation, with an older one every so often, when enough wall time is left."""
+    youngest generation, with an older one every so often, when enough wall time is left and it
+    holds as many new objects as would have started an automatic collection."""
 
     def __init__(self, pacing: Pacing, stats: RunStats) -> None:
         self._pacing = pacing
@@ -886,11 +887,14 @@ class _SlackCollector:
         self._n = 0
         self._skipped = 0
         self._was_enabled = gc.isenabled()
+        self._young_min = gc.get_threshold()[0]  # when automatic collection would have run (700 by default)
         gc.collect()
         gc.freeze()
         gc.disable()
 
     def __call__(self, wall_left_s: float) -> None:
+        if gc.get_count()[0] < self._young_min:
+            return  # too few new objects to be worth a pass (most of a tick's are freed by reference counting)
         if wall_left_s < self._pacing.gc_slack_s and self._skipped < MAX_GC_SKIPS:
             self._stats.gc_skipped += 1
             self._skipped += 1
