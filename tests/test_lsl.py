@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import csv
 import json
+import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -27,7 +29,7 @@ from experiment_server.sessions import create_session, open_db, utc_now
 from experiment_server.study import StudyError, load_study, load_study_text
 from experiment_server.participants import new_participant_id
 from protocols.codec import Encoder
-from experiment_server.testing.stack import REALTIME
+from experiment_server.testing.stack import REALTIME, free_port
 from test_session_integration import SPEED
 from test_xdf import stream_xml, write_xdf
 
@@ -122,6 +124,62 @@ def test_outlets_describe_themselves_and_keep_their_source_ids(tmp_path: Path) -
         db.close()
 
 
+class FoxgloveWatcher:
+    """A Foxglove WebSocket client on a thread: connects (retrying while the server starts), subscribes to
+    every channel and counts the messages per topic."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.received: dict[str, int] = {}
+        self.last_state: dict | None = None
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from websockets.exceptions import ConnectionClosed
+        from websockets.sync.client import connect
+
+        try:
+            while not self._stop.is_set():
+                try:
+                    ws = connect(f"ws://127.0.0.1:{self.port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2)
+                    break
+                except OSError:
+                    time.sleep(0.5)
+            else:
+                return
+            with ws:
+                subs: dict[int, str] = {}
+                while not self._stop.is_set():
+                    try:
+                        frame = ws.recv(timeout=0.5)
+                    except TimeoutError:
+                        continue
+                    if isinstance(frame, str):
+                        op = json.loads(frame)
+                        if op["op"] == "advertise":
+                            new = {len(subs) + i + 1: c for i, c in enumerate(op["channels"])}
+                            subs.update({sid: c["topic"] for sid, c in new.items()})
+                            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                                {"id": sid, "channelId": c["id"]} for sid, c in new.items()]}))
+                    elif frame[0] == 0x01:
+                        topic = subs[struct.unpack_from("<I", frame, 1)[0]]
+                        self.received[topic] = self.received.get(topic, 0) + 1
+                        if topic == "/session_state":
+                            self.last_state = json.loads(frame[13:])
+        except ConnectionClosed:
+            return  # the server stopped with the session
+        except Exception as exc:  # noqa: BLE001 - reported by the test
+            if not self._stop.is_set():
+                self.error = exc
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+
 def _mcap(path: Path) -> tuple[int, dict[tuple[str, int], int]]:
     """The LSL offset recorded in the MCAP and {(topic, envelope seq): log time} of the marker sources."""
     offsets, log_times = [], {}
@@ -143,8 +201,10 @@ def test_markers_of_a_demo_session_map_onto_the_mcap_within_1_ms(tmp_path: Path)
     study = tmp_path / "study.yaml"  # the paper's, with the server waiting for this test's inlet (as for LabRecorder)
     study.write_text(PAPER.read_text(encoding="utf-8") + "\nlsl:\n  enabled: false\n  wait_for_recorder_s: 120\n",
                      encoding="utf-8")
+    fox_port = free_port()
+    fox = FoxgloveWatcher(fox_port)  # and `serve --foxglove`, through the demo, watched by a plain WebSocket client
     proc = subprocess.Popen([sys.executable, "-m", "comanip", "demo", "--sets", "1", "--out", str(out), "--lsl",
-                             "--study", str(study),
+                             "--study", str(study), "--foxglove", str(fox_port),
                              "--speed", f"{SPEED:g}", *(["--realtime"] if REALTIME else [])],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     markers: list[tuple[float, dict]] = []
@@ -180,9 +240,13 @@ def test_markers_of_a_demo_session_map_onto_the_mcap_within_1_ms(tmp_path: Path)
             proc.wait()
         for inlet in inlets.values():
             inlet.close_stream()
+        fox.stop()
 
     [folder] = list((out / "data" / "sessions").iterdir())
     offset_ns, log_times = _mcap(folder / "session.mcap")
+    assert fox.error is None, fox.error
+    assert {"/foxglove/cmo_pose", "/foxglove/tf", "/foxglove/scene", "/session_state"} <= set(fox.received), fox.received
+    assert fox.last_state["payload"]["session_id"] == folder.name
     events = [m["event"] for _, m in markers]
     assert {"session_started", "set_begin", "set_end", "goal_shown", "tlx_start", "tlx_end", "survey_start", "survey_end"} <= set(events), \
         [(m["event"], m.get("to")) for _, m in markers]
