@@ -15,19 +15,16 @@ analysis), "A" (slower) and "C" (faster), so that comparisons have something to 
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer
 
 from analysis import data
+from analysis.session_writer import PoseMcapWriter, write_csv
 from experiment_server import tlx
-from protocols.schema import envelope_schema
 from task_sets.sampling import sample_valid_set
 from task_sets.spec import default_spec
 
@@ -95,34 +92,18 @@ def _min_jerk(tau: np.ndarray) -> np.ndarray:
 
 
 class _SessionWriter:
-    """Builds one session: poses into the MCAP as it goes, rows kept for the tables."""
+    """Builds one session: poses into the MCAP as it goes (with tracker noise), rows kept for the tables."""
 
     def __init__(self, path: Path, study: SyntheticStudy, rng: np.random.Generator) -> None:
         self.study = study
         self.rng = rng
         self.path = path
-        self.writer = Writer(str(path / data.SESSION_MCAP), compression=CompressionType.ZSTD)
-        self.writer.start(profile="", library="comanip analysis.synthetic")
-        pose_schema = self.writer.register_schema(
-            "comanip.cmo_pose", SchemaEncoding.JSONSchema, json.dumps(envelope_schema("cmo_pose")).encode()
-        )
-        event_schema = self.writer.register_schema(
-            "comanip.session_event", SchemaEncoding.JSONSchema, json.dumps(envelope_schema("session_event")).encode()
-        )
-        self.pose_channel = self.writer.register_channel(data.CMO_POSE_TOPIC, MessageEncoding.JSON, pose_schema)
-        self.event_channel = self.writer.register_channel("/session/session_event", MessageEncoding.JSON, event_schema)
-        self.seq = 0
+        self.mcap = PoseMcapWriter(path / data.SESSION_MCAP, "comanip analysis.synthetic", z_m=CMO_HEIGHT_M)
         self.t_ns = 1_000 * NS  # server monotonic clock at the first go
         self.x = self.y = self.yaw = 0.0
 
-    def _stamp(self) -> int:
-        self.seq += 1
-        return self.seq
-
     def event(self, t_ns: int, name: str, detail: dict) -> None:
-        env = {"type": "session_event", "version": 1, "seq": self._stamp(), "stamp_ns": t_ns,
-               "payload": {"event": name, "state": "trial", "detail": detail}}  # fmt: skip
-        self.writer.add_message(self.event_channel, log_time=t_ns, data=json.dumps(env).encode(), publish_time=t_ns)
+        self.mcap.event(t_ns, name, detail)
 
     def poses(self, t_s: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, t0_ns: int) -> None:
         """Write poses sampled at t_s (s after t0_ns), with jitter, drops and noise."""
@@ -132,20 +113,10 @@ class _SessionWriter:
         ts = t0_ns + np.round((t_s + jitter) * NS).astype(np.int64)
         xn = x + self.rng.normal(0, st.noise_m, len(t_s))
         yn = y + self.rng.normal(0, st.noise_m, len(t_s))
-        add = self.writer.add_message
-        ch = self.pose_channel
-        for t, px, py, a in zip(ts[keep].tolist(), xn[keep].tolist(), yn[keep].tolist(), yaw[keep].tolist(), strict=True):
-            seq = self._stamp()
-            msg = (
-                f'{{"type":"cmo_pose","version":1,"seq":{seq},"stamp_ns":{t},"payload":{{"timestamp":'
-                f'{{"sec":{t // NS},"nsec":{t % NS}}},"frame_id":"world","pose":{{"position":{{"x":{px:.6f},'
-                f'"y":{py:.6f},"z":{CMO_HEIGHT_M}}},"orientation":{{"x":0.0,"y":0.0,"z":{math.sin(a / 2):.8f},'
-                f'"w":{math.cos(a / 2):.8f}}}}}}}}}'
-            )
-            add(ch, log_time=t, data=msg.encode(), publish_time=t)
+        self.mcap.poses(ts[keep].tolist(), xn[keep].tolist(), yn[keep].tolist(), yaw[keep].tolist())
 
     def close(self) -> None:
-        self.writer.finish()
+        self.mcap.close()
 
 
 def _move(
@@ -204,14 +175,6 @@ def _participant_weights(rng: np.random.Generator) -> dict[str, int]:
     return tlx.weights_from_choices(picks)
 
 
-def _write_csv(path: Path, columns: tuple[str, ...], rows: list[dict]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=columns, lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-
-
 def write_session(root: Path, study: SyntheticStudy, index: int) -> Path:
     """Generate participant `index`'s session folder under root; returns the folder."""
     rng = np.random.default_rng([study.seed, index])
@@ -241,7 +204,6 @@ def write_session(root: Path, study: SyntheticStudy, index: int) -> Path:
                 while True:
                     abort = bool(rng.random() < study.abort_probability)
                     first = not trials or trials[-1]["set_index"] != set_index
-                    at_go = (sw.x, sw.y)
                     go, end, _, _ = _move(sw, task, goal, factor * skill, abort, PREROLL_S if first else 0.0)
                     sw.event(go, "trial_started", {"set_index": set_index, "task": task, "attempt": attempt})
                     sw.event(end, "trial_aborted" if abort else "trial_completed", {"set_index": set_index, "attempt": attempt})
@@ -250,7 +212,7 @@ def write_session(root: Path, study: SyntheticStudy, index: int) -> Path:
                         "condition": cond, "counts_for_analysis": str(counts).lower(), "task": task,
                         "attempt": attempt, "status": "aborted" if abort else "completed", "go_ns": go,
                         "completed_ns": "" if abort else end, "goal_x": goal[0], "goal_y": goal[1], "goal_yaw": 0.0,
-                        "start_x": round(at_go[0], 6), "start_y": round(at_go[1], 6),
+                        "start_x": sx, "start_y": sy,
                     })  # fmt: skip
                     if not abort:
                         break
@@ -280,9 +242,9 @@ def write_session(root: Path, study: SyntheticStudy, index: int) -> Path:
             survey.append({"participant_id": participant, "session_id": session, "questionnaire": q,
                            "item_id": item, "scale": "likert_5", "value": int(np.clip(round(rng.normal(m, 0.9)), 1, 5)),
                            "anchor_low": LIKERT_ANCHORS[0], "anchor_high": LIKERT_ANCHORS[1]})  # fmt: skip
-    _write_csv(folder / data.TRIALS_CSV, data.TRIAL_COLUMNS, trials)
-    _write_csv(folder / data.TLX_CSV, data.TLX_COLUMNS, tlx_rows)
-    _write_csv(folder / data.SURVEY_CSV, data.SURVEY_COLUMNS, survey)
+    write_csv(folder / data.TRIALS_CSV, data.TRIAL_COLUMNS, trials)
+    write_csv(folder / data.TLX_CSV, data.TLX_COLUMNS, tlx_rows)
+    write_csv(folder / data.SURVEY_CSV, data.SURVEY_COLUMNS, survey)
     plan = {"participant_id": participant, "session_id": session, "seed": [study.seed, index], "sets": plan_sets}
     (folder / data.PLAN_JSON).write_text(json.dumps(plan, indent=1), encoding="utf-8")
     manifest = {"session_id": session, "participant_id": participant, "generator": "analysis.synthetic",

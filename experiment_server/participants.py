@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import secrets
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,8 +45,9 @@ def _check_char(body: str) -> str:
     return ID_ALPHABET[total % len(ID_ALPHABET)]
 
 
-def new_participant_id() -> str:
-    body = "".join(secrets.choice(ID_ALPHABET) for _ in range(_BODY))
+def new_participant_id(choice: Callable[[str], str] = secrets.choice) -> str:
+    """A fresh pseudonym; `choice` draws one character (a seeded generator's for simulated people)."""
+    body = "".join(choice(ID_ALPHABET) for _ in range(_BODY))
     return f"P-{body}{_check_char(body)}"
 
 

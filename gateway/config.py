@@ -329,13 +329,19 @@ class PlantParams:
     # Where the CMO's centre starts (world x, y in m, yaw in rad): the workspace centre of
     # studies/paper.yaml, where the paper's participants started and ended each set.
     cmo_start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # The arm's direction effects (the paper saw y-tasks slower than x-tasks and x- slower than x+):
+    # its sideways (base y) stiffness is the preset's times k_y_scale, and pushed toward the base
+    # (base -x) the bellows are stiffer by the factor 1 + bellows_bias. Fitted values: gateway/sim/population.yaml.
+    k_y_scale: float = 1.0
+    bellows_bias: float = 0.0
     cmo: CmoGeometry = field(default_factory=CmoGeometry)
     arm: ArmGeometry = field(default_factory=ArmGeometry)
     trackers: TrackerOffsets = field(default_factory=TrackerOffsets)
 
     def __post_init__(self) -> None:
-        for name in ("base_accel_max", "base_yaw_accel_max", "substep_s"):
+        for name in ("base_accel_max", "base_yaw_accel_max", "substep_s", "k_y_scale"):
             _positive(getattr(self, name), f"plant.{name}")
+        _require(self.bellows_bias > -1.0, "plant.bellows_bias", "must be > -1 (the stiffness stays positive)")
 
 
 @dataclass(frozen=True)
@@ -360,11 +366,14 @@ class LeaderParams:
     stop_speed: float = 0.05  # m/s, and slower than this
     lean_rate: float = 2.0  # 1/s, how fast the push grows when the CMO is stuck short of the goal
     rejoin_m: float = 0.045  # walks it back if it drifts this far (below the study's completion tolerance)
+    wobble: float = 0.0  # SD of a planned path's sideways bulge, per metre of the move (0: a straight line)
+    split_diagonal: float = 0.0  # probability of making a diagonal move x first, then y (as some of the paper's did)
 
     def __post_init__(self) -> None:
         for name in ("duration_base_s", "k_hand", "k_hold", "force_max", "torque_max", "noise_tau_s", "tolerance_m", "stop_speed", "rejoin_m"):
             _positive(getattr(self, name), f"leader.{name}")
-        for name in ("duration_per_m_s", "duration_sd", "lean_rate", "c_hand", "c_hold", "k_hand_yaw", "c_hand_yaw", "noise_n"):
+        for name in ("duration_per_m_s", "duration_sd", "lean_rate", "c_hand", "c_hold", "k_hand_yaw", "c_hand_yaw", "noise_n", "wobble"):
             _non_negative(getattr(self, name), f"leader.{name}")
         _require(self.reaction_s[0] >= 0 and self.reaction_s[1] >= 0, "leader.reaction_s", "mean and SD must be >= 0")
         _require(self.rejoin_m > self.tolerance_m, "leader.rejoin_m", "must exceed tolerance_m, or the participant never settles")
+        _require(0.0 <= self.split_diagonal <= 1.0, "leader.split_diagonal", "is a probability, in [0, 1]")

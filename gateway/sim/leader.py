@@ -4,7 +4,10 @@ Human-like in the few ways that matter to the robot's controller:
 
 * reaction time - nothing happens for ~0.35 s after a new goal appears;
 * a minimum-jerk plan from where the CMO is to the goal, with a duration that grows
-  with distance and varies from task to task (bell-shaped velocity, no overshoot);
+  with the path's length and varies from task to task (bell-shaped velocity, no
+  overshoot); the planned path bows sideways by a random amount (``wobble``, a
+  half-sine bulge), and a diagonal move is made x first, then y, with probability
+  ``split_diagonal`` (two minimum-jerk legs, as some of the paper's participants did);
 * the participant's arms are an impedance toward the planned point,
   F = K_h (p_plan - c) + C_h (v_plan - c'), plus slowly varying noise, and the
   force is limited to ``force_max``: when the robot does not give way (a wide
@@ -82,6 +85,8 @@ class SimulatedLeader:
         self._hold: tuple[float, float, float] | None = None
         self._noise = (0.0, 0.0)
         self._lean = (0.0, 0.0)  # how far past the plan the participant leans after it ends
+        self._via: tuple[float, float] | None = None  # the corner of a diagonal made x first, then y
+        self._bulge = 0.0  # sideways bulge of this plan's path (m, signed)
         self._noise_decay: tuple[float, float, float] | None = None  # (dt, a, sqrt(1 - a^2)) of the last step
 
     @property
@@ -126,10 +131,8 @@ class SimulatedLeader:
         if self._phase is LeaderPhase.MOVING and self._goal is not None:
             gx, gy, gyaw = self._goal
             tau = (t - self._t0) / self._duration
-            shape, rate = minimum_jerk(tau)
-            sx, sy = self._start
-            px, py = sx + (gx - sx) * shape + self._lean[0], sy + (gy - sy) * shape + self._lean[1]
-            pvx, pvy = (gx - sx) * rate / self._duration, (gy - sy) * rate / self._duration
+            px, py, pvx, pvy = self._planned(tau)
+            px, py = px + self._lean[0], py + self._lean[1]
             target_yaw = gyaw
         else:
             assert self._hold is not None
@@ -151,11 +154,48 @@ class SimulatedLeader:
         tz = max(-p.torque_max, min(p.torque_max, tz))
         return LeaderAction((fx, fy), tz, self._phase)
 
+    def _planned(self, tau: float) -> tuple[float, float, float, float]:
+        """The planned point and its velocity at normalised time tau (straight with a bulge, or two legs)."""
+        assert self._goal is not None
+        gx, gy, _ = self._goal
+        sx, sy = self._start
+        d = self._duration
+        if self._via is not None:
+            vx_, vy_ = self._via
+            first = math.hypot(vx_ - sx, vy_ - sy)
+            split = first / (first + math.hypot(gx - vx_, gy - vy_))
+            if tau < split:
+                shape, rate = minimum_jerk(tau / split)
+                k = rate / (d * split)
+                return sx + (vx_ - sx) * shape, sy + (vy_ - sy) * shape, (vx_ - sx) * k, (vy_ - sy) * k
+            shape, rate = minimum_jerk((tau - split) / (1.0 - split))
+            k = rate / (d * (1.0 - split))
+            return vx_ + (gx - vx_) * shape, vy_ + (gy - vy_) * shape, (gx - vx_) * k, (gy - vy_) * k
+        shape, rate = minimum_jerk(tau)
+        ex, ey = gx - sx, gy - sy
+        px, py = sx + ex * shape, sy + ey * shape
+        pvx, pvy = ex * rate / d, ey * rate / d
+        if self._bulge != 0.0:
+            length = math.hypot(ex, ey)
+            nx, ny = -ey / length, ex / length
+            side, side_rate = self._bulge * math.sin(math.pi * shape), self._bulge * math.pi * math.cos(math.pi * shape) * rate / d
+            px, py, pvx, pvy = px + nx * side, py + ny * side, pvx + nx * side_rate, pvy + ny * side_rate
+        return px, py, pvx, pvy
+
     def _plan(self, cx: float, cy: float, t: float) -> None:
         assert self._goal is not None
         p = self._p
-        distance = math.hypot(self._goal[0] - cx, self._goal[1] - cy)
-        nominal = p.duration_base_s + p.duration_per_m_s * distance
+        gx, gy, _ = self._goal
+        distance = math.hypot(gx - cx, gy - cy)
+        self._via, self._bulge = None, 0.0
+        length = distance
+        diagonal = distance > 0.3 and min(abs(gx - cx), abs(gy - cy)) > 0.35 * distance
+        if p.split_diagonal > 0.0 and diagonal and self._rng.random() < p.split_diagonal:
+            self._via = (gx, cy)  # x first, then y
+            length = abs(gx - cx) + abs(gy - cy)
+        elif p.wobble > 0.0 and distance > 0.1:
+            self._bulge = float(self._rng.normal(0.0, p.wobble * distance))
+        nominal = p.duration_base_s + p.duration_per_m_s * length
         self._duration = max(0.5 * nominal, nominal * (1.0 + p.duration_sd * self._rng.normal()))
         self._start = (cx, cy)
         self._lean = (0.0, 0.0)

@@ -1,0 +1,157 @@
+"""Fit the simulated participants to the paper's HSR table: `python -m comanip.calibrate`.
+
+The procedure (docs/simulation.md), reproducible from its seed:
+
+1. Simulate the paper's design with the current population: `--participants` people (19, the
+   paper's) through studies/paper.yaml's analysed sets on the co-simulation, the paper's wheel
+   strategy, the same seeds every round (common random numbers, so a change of the parameters,
+   not of the draws, moves the results).
+2. Compare per row of the paper's completion-time table and the overall scaled path length, and
+   move each free parameter by the ratio of the statistic it mainly sets (damped, in log space):
+   the x-tasks' mean -> both duration terms; diagonal over straight -> `duration_per_m_s`; y over
+   x -> the arm's sideways stiffness `k_y_scale`; x- over x+ -> the bellows' bias; the SD ->
+   the between- and within-person spreads; the scaled path length -> the path wobble. The
+   sensitivity of each pair is measured from the previous round (a secant), starting at 1.
+3. Stop when every target is within its tolerance (mean 5 %, SD 10 %, path 5 %) or after
+   `--rounds`; write gateway/sim/population.yaml with the values, the targets, the residuals of
+   the last round and how it was run.
+
+`split_diagonal` (how often a person makes a diagonal x first, then y) stays at the value in the
+file: the paper says only that some did.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import math
+import shutil
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+from analysis.paper import PAPER_HSR, compare_with_paper
+from analysis.tables import TrialResult
+from comanip.simulate import SimOptions, simulate
+from experiment_server.study import load_study
+from gateway.sim.population import DEFAULT_POPULATION, Population, load_population, save_population
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_STUDY = ROOT / "studies" / "paper.yaml"
+MEAN_TOL, SD_TOL, PATH_TOL = 0.05, 0.10, 0.05
+DAMPING = 0.8
+
+
+def statistics(results: Sequence[TrialResult]) -> dict[str, float]:
+    """The statistics the fit matches, from the analysis' own per-trial metrics."""
+    ct = {r.row: r for r in compare_with_paper(results, "completion_time_s")}
+    path = {r.row: r for r in compare_with_paper(results, "scaled_path_length")}
+    return {
+        "x": ct["t_x±"].mean, "x-/x+": ct["t_x-"].mean / ct["t_x+"].mean, "y/x": ct["t_y±"].mean / ct["t_x±"].mean,
+        "xy/x": ct["t_xy±±"].mean / ct["t_x±"].mean, "sd": ct["Overall"].sd, "path-1": path["Overall"].mean - 1.0,
+    }
+
+
+def targets() -> dict[str, float]:
+    t, p = PAPER_HSR["completion_time_s"], PAPER_HSR["scaled_path_length"]
+    return {"x": t["t_x±"][0], "x-/x+": t["t_x-"][0] / t["t_x+"][0], "y/x": t["t_y±"][0] / t["t_x±"][0],
+            "xy/x": t["t_xy±±"][0] / t["t_x±"][0], "sd": t["Overall"][1], "path-1": p["Overall"][0] - 1.0}
+
+
+# statistic -> the parameters it moves (all by the same factor)
+LEVERS: dict[str, tuple[str, ...]] = {
+    "x": ("duration_base_s", "duration_per_m_s"), "xy/x": ("duration_per_m_s",), "y/x": ("k_y_scale",),
+    "x-/x+": ("bias_factor",), "sd": ("pace_sd", "duration_sd"), "path-1": ("wobble",),
+}
+
+
+def _get(pop: Population, name: str) -> float:
+    return 1.0 + pop.bellows_bias if name == "bias_factor" else getattr(pop, name)
+
+
+def _set(values: dict[str, float], name: str, value: float) -> None:
+    if name == "bias_factor":
+        values["bellows_bias"] = value - 1.0
+    else:
+        values[name] = value
+
+
+def step(pop: Population, got: dict[str, float], want: dict[str, float],
+         gain: dict[str, float]) -> Population:
+    """One damped multiplicative update of every lever toward its target."""
+    values: dict[str, float] = {}
+    for stat, names in LEVERS.items():
+        factor = (want[stat] / got[stat]) ** (DAMPING / gain[stat]) if got[stat] > 0 else 1.0
+        factor = min(2.0, max(0.5, factor))
+        for name in names:
+            current = values.get("bellows_bias", pop.bellows_bias) + 1.0 if name == "bias_factor" else values.get(name, getattr(pop, name))
+            _set(values, name, current * factor)
+    return dataclasses.replace(pop, **values)
+
+
+def converged(got: dict[str, float], want: dict[str, float]) -> bool:
+    tol = {"sd": SD_TOL, "path-1": PATH_TOL * (1.0 + want["path-1"]) / want["path-1"]}
+    return all(abs(got[k] / want[k] - 1.0) <= tol.get(k, MEAN_TOL) for k in want)
+
+
+def run_round(pop: Population, participants: int, sets: int, seed: int, jobs: int, work: Path) -> list[TrialResult]:
+    path = work / "population.yaml"
+    save_population(pop, path, "a calibration round")
+    out = work / "sessions"
+    shutil.rmtree(out, ignore_errors=True)
+    opts = SimOptions(study=PAPER_STUDY, participants=participants, out=out, seed=seed, analysis_sets_only=True,
+                      max_sets=sets, population=path, jobs=jobs)
+    _, results = simulate(opts, load_study(PAPER_STUDY), pop)
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m comanip.calibrate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--participants", type=int, default=19, help="simulated people per round (the paper's 19)")
+    parser.add_argument("--sets", type=int, default=2,
+                        help="analysed sets per person per round (each has all 8 tasks; the paper's 6 to validate)")
+    parser.add_argument("--rounds", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=2024)
+    parser.add_argument("--jobs", type=int, default=0)
+    parser.add_argument("--start", type=Path, default=DEFAULT_POPULATION, help="the population to start from")
+    parser.add_argument("--out", type=Path, default=DEFAULT_POPULATION, help="where the fitted population goes")
+    args = parser.parse_args(argv)
+    pop = load_population(args.start)
+    want = targets()
+    gain = dict.fromkeys(LEVERS, 1.0)
+    previous: tuple[Population, dict[str, float]] | None = None
+    history = []
+    with tempfile.TemporaryDirectory(prefix="comanip-calibrate-") as tmp:
+        for k in range(1, args.rounds + 1):
+            got = statistics(run_round(pop, args.participants, args.sets, args.seed, args.jobs, Path(tmp)))
+            history.append({"round": k, **{s: round(v, 4) for s, v in got.items()}})
+            print(f"round {k}: " + ", ".join(f"{s} {got[s]:.3f} (paper {want[s]:.3f})" for s in want), flush=True)
+            if converged(got, want):
+                break
+            if previous is not None:  # the measured sensitivity d log(stat) / d log(lever), kept in [0.2, 5]
+                before_pop, before = previous
+                for stat, names in LEVERS.items():
+                    d_lever = math.log(_get(pop, names[0]) / _get(before_pop, names[0]))
+                    if abs(d_lever) > 1e-3 and got[stat] > 0 and before[stat] > 0:
+                        gain[stat] = min(5.0, max(0.2, math.log(got[stat] / before[stat]) / d_lever))
+            previous = (pop, got)
+            pop = step(pop, got, want, gain)
+    residuals = {s: round(got[s] / want[s] - 1.0, 4) for s in want}
+    pop = dataclasses.replace(pop, provenance={
+        "fitted": f"fitted {datetime.date.today().isoformat()} by python -m comanip.calibrate "
+                  f"--participants {args.participants} --sets {args.sets} --seed {args.seed} ({len(history)} rounds)",
+        "targets": "the seed paper's HSR (setting B) completion-time table and overall scaled path length",
+        "target_values": {s: round(v, 4) for s, v in want.items()},
+        "residuals": residuals, "converged": converged(got, want), "history": history,
+    })
+    save_population(pop, args.out, "Simulated participants (gateway/sim/population.py), fitted to the paper's HSR "
+                                   "table by `python -m comanip.calibrate`;\nsee docs/simulation.md. Edit by re-running "
+                                   "the fit, not by hand.")
+    print(f"wrote {args.out} (residuals {residuals})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
