@@ -116,6 +116,10 @@ class NetFtSimulator(SimulatedDevice):
         raw = self.calibration.to_counts(tuple(map(float, self.wrench_source(t_ns))))
         return tuple(map(sub, raw, self._bias))
 
+    def due(self, now: int) -> bool:
+        """Whether a record is due by ``now`` (a pass before then sends nothing)."""
+        return now >= self._next_ns
+
     def step_to(self, now: int) -> None:
         """One pass at time ``now``: answer requests, send a record if one is due."""
         sock = self._sock

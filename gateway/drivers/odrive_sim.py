@@ -372,6 +372,11 @@ class OdriveSimulator(SimulatedDevice):
 
     # ------------------------------------------------------------------ thread
 
+    def due(self, now: int) -> bool:
+        """Whether a cyclic frame is due by ``now`` or a test hook changed a node (else a pass would
+        only take the host's frames and move the motors, with nothing to send)."""
+        return now >= self._next_due_ns or self._touched
+
     def step_to(self, now: int) -> None:
         """One pass at time ``now``: take the host's frames, move the motors, send what is due.
 

@@ -132,6 +132,10 @@ class PressureControllerSim(SimulatedDevice):
 
     # ------------------------------------------------------------------ thread
 
+    def due(self, now: int) -> bool:
+        """Whether a state or heartbeat is due by ``now`` (a pass before then sends nothing)."""
+        return now >= self._next_state_ns or now >= self._next_hb_ns
+
     def step_to(self, now: int) -> None:
         """One pass at time ``now``: take commands, move the chambers, send what is due."""
         sock = self._sock

@@ -24,8 +24,8 @@ paced (real clock) and unpaced (a simulated clock, faster than real time, determ
 for a seed). The drivers' own blocking waits (connect, enable) are turned into
 ``SimWorld.idle`` — time passes for the simulated world too — by the small ``Lockstep*``
 subclasses below, which otherwise run the drivers' and simulators' code unchanged. A
-driver's read also brings its own device up to the clock first: real devices keep talking
-while a paced loop runs late, and so must these.
+driver's read also brings its own device up to the clock first when the device has something
+due by then: real devices keep talking while a paced loop runs late, and so must these.
 """
 
 from __future__ import annotations
@@ -77,6 +77,15 @@ HOST_COMMANDS = frozenset({oc.CmdId.ESTOP, oc.CmdId.SET_AXIS_STATE, oc.CmdId.SET
 
 # -- ODrive nodes in lockstep ---------------------------------------------------------------
 
+def _catch_up(device: OdriveSimulator | NetFtSimulator | PressureControllerSim, now: int) -> None:
+    """A driver's read brings its lockstep device to ``now`` when it has something to send by then:
+    a loop running late still reads what a real device would have sent meanwhile. When nothing is
+    due the pass would only split the world's next step in two (and bill the simulator's work to
+    the gateway's tick), so it is left to that step, as in an unpaced run."""
+    if device.due(now):
+        device.step_to(now)
+
+
 class LockstepOdriveAxes(OdriveAxes):
     """The real ODrive driver on a private virtual channel; its waits let the world run."""
 
@@ -114,7 +123,7 @@ class LockstepOdriveAxes(OdriveAxes):
         if block_s > 0:
             self._idle(block_s)
         else:  # real nodes keep talking while the loop is late: catch them up to now
-            self.simulator.step_to(self._clock())
+            _catch_up(self.simulator, self._clock())
         super()._drain(0.0)
 
     def _receive(self, timeout: float = 0.0) -> None:
@@ -148,7 +157,7 @@ class _LockstepPeer(SimulatedPeer):
         if wait_s:
             self._idle(wait_s)
         else:  # a real device keeps sending while the loop is late: catch it up to now
-            self.simulator.step_to(self._clock())
+            _catch_up(self.simulator, self._clock())  # type: ignore[arg-type]
         super()._drain(0.0)  # type: ignore[misc]
 
 
