@@ -24,6 +24,8 @@ from mcap.reader import make_reader
 from experiment_server.recording.lsl_outlets import (CMO_CHANNELS, CMO_STREAM, MARKER_STREAM, STATE_CHANNELS,
                                                      STATE_STREAM, LslOutlets, LslSettings, MarkerBuilder,
                                                      configure_lsl)
+from experiment_server.recording.live import LiveSink, LiveSinks
+from experiment_server.runner import NullRecorder
 from experiment_server.session import TrialEnd, TrialStart
 from experiment_server.sessions import create_session, open_db, utc_now
 from experiment_server.study import StudyError, load_study, load_study_text
@@ -295,3 +297,45 @@ def test_markers_of_a_demo_session_map_onto_the_mcap_within_1_ms(tmp_path: Path)
         for r in rows:
             assert float(r["t_from_go_s"]) >= 0 and r["status"] == trials[key]
             assert float(r["pupil_mm"]) - float(r["t_from_go_s"]) == pytest.approx(lo, abs=1e-3)
+
+
+class _Primary(NullRecorder):
+    def __init__(self) -> None:
+        self.times: list[int] = []
+
+    def on_message(self, link, direction, message, peer, *, t_ns=None, data=None) -> None:
+        self.times.append(t_ns)
+
+
+class _StuckSink(LiveSink):
+    """A sink whose thread is held (a starved machine, a slow consumer) until released; or fails."""
+
+    name = "stuck sink"
+
+    def __init__(self, fail: bool = False) -> None:
+        super().__init__()
+        self.release = threading.Event()
+        self.fail = fail
+        self.times: list[int] = []
+
+    def handle(self, kind, t_ns, item) -> None:
+        if self.fail:
+            raise RuntimeError("broken on purpose")
+        self.release.wait()
+        self.times.append(t_ns)
+
+
+def test_a_held_or_broken_live_sink_never_holds_up_the_loop_nor_the_recording() -> None:
+    primary, held, broken = _Primary(), _StuckSink(), _StuckSink(fail=True)
+    tee = LiveSinks(primary, [held, broken])
+    held.open()
+    broken.open()
+    enc = Encoder()
+    for _ in range(5_000):  # the loop's hooks return while the held sink has not taken one message
+        tee.on_message("session", "out", enc.message("session_event", {"event": "note", "state": "consent",
+                                                                       "detail": {}}), None)
+    assert len(primary.times) == 5_000 and held.times == []
+    held.release.set()
+    tee.close()
+    assert held.times == primary.times  # every message, with the primary's log time
+    assert isinstance(broken.failed, RuntimeError) and broken.handled == 0
