@@ -22,6 +22,7 @@ raises COMMAND_TIMEOUT until the next command.
 
 from __future__ import annotations
 
+import itertools
 import os
 import select
 import socket
@@ -109,7 +110,7 @@ class PressureControllerSim(SimulatedDevice):
     def mean_pressure_pa(self) -> float:
         """Mean over every chamber (the arm's bias pressure, which sets its stiffness)."""
         with self._lock:
-            return sum(p for joint in self._p for p in joint) / (4 * self._n)
+            return sum(itertools.chain.from_iterable(self._p)) / (4 * self._n)  # the same additions, in order
 
     def modes(self) -> list[int]:
         with self._lock:
