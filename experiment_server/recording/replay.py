@@ -266,9 +266,11 @@ def unique_recording_ids(sources: list[ReplaySource]) -> None:
         seen.add(rid)
 
 
-def send(source: ReplaySource, rrd: Path, url: str) -> None:
+def send(source: ReplaySource, rrd: Path, url: str, *, failed: Callable[[], str | None],
+         say: Callable[[str], None]) -> None:
     """Send one session's recording, with its name and start time and the live blueprint, to the
-    viewer or server at `url` (a rerun+http://…/proxy address)."""
+    viewer or server at `url` (a rerun+http://…/proxy address). `failed()` says why the receiver
+    has stopped, if it has: then this raises RuntimeError with that, instead of waiting for it."""
     import rerun as rr
     import rerun.chunk as rc
 
@@ -281,9 +283,21 @@ def send(source: ReplaySource, rrd: Path, url: str) -> None:
         if source.start_unix_ns is not None:
             rec.send_recording_start_time_nanos(source.start_unix_ns)
         rec.send_chunks(rc.RrdReader(str(rrd)).store())
-        rec.flush(timeout_sec=300.0)
+        waited = 0
+        while True:
+            try:
+                rec.flush(timeout_sec=2.0)
+                break
+            except RuntimeError as exc:
+                why = failed()
+                if why is not None:
+                    raise RuntimeError(why) from exc
+                waited += 2
+                if waited % 10 == 0:
+                    say(f"  still sending {source.name} to {url} ({exc}) ...")
     finally:
-        rec.disconnect()
+        if failed() is None:
+            rec.disconnect()
 
 
 def shown(path: Path) -> str:

@@ -14,6 +14,7 @@ import shutil
 import signal
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from types import FrameType
@@ -121,12 +122,33 @@ def _show(args: argparse.Namespace, sources: list, scratch: Path) -> int:
         return 1
 
 
-def _send_all(sources: list, rrds: list[Path], url: str) -> None:
+def _send_all(sources: list, rrds: list[Path], url: str, failed) -> None:
+    """Send every recording; a receiver that stops meanwhile is a ViewerError saying what it said."""
     from experiment_server.recording.replay import send, shown
+    from experiment_server.recording.rerun_cli import ViewerError
 
     for source, rrd in zip(sources, rrds):
         _say(f"  sending {source.name} ({shown(rrd)}, {rrd.stat().st_size / 1e6:.1f} MB) ...")
-        send(source, rrd, url)
+        errors: list[BaseException] = []
+
+        def work(source=source, rrd=rrd) -> None:
+            try:
+                send(source, rrd, url, failed=failed, say=_say)
+            except BaseException as exc:  # noqa: BLE001 - handed to the main thread below
+                errors.append(exc)
+
+        # on a thread, so that a receiver dying mid-send (rerun's send can then block) is seen here
+        sender = threading.Thread(target=work, name="replay-send", daemon=True)
+        sender.start()
+        while sender.is_alive():
+            sender.join(0.5)
+            why = failed()
+            if why is not None and sender.is_alive():
+                raise ViewerError(why)
+        if errors:
+            if isinstance(errors[0], RuntimeError):
+                raise ViewerError(str(errors[0])) from errors[0]
+            raise errors[0]
 
 
 def _native(sources: list, rrds: list[Path]) -> tuple[int | None, str | None]:
@@ -135,8 +157,19 @@ def _native(sources: list, rrds: list[Path]) -> tuple[int | None, str | None]:
     from experiment_server.recording.rerun_cli import NativeViewer
 
     viewer = NativeViewer(_say)
+
+    def failed() -> str | None:
+        code = viewer.process.exited()
+        if code is None:
+            return None
+        return f"the rerun viewer exited at once (exit code {code}); it said:\n{viewer.process.tail()}"
+
     try:
-        _send_all(sources, rrds, viewer.url)
+        try:
+            _send_all(sources, rrds, viewer.url, failed)
+        except ViewerError as exc:
+            viewer.stop()
+            return None, str(exc)
         _say(f"showing {len(sources)} recording(s) in the rerun viewer (pid {viewer.process.pid}, {viewer.url}): "
              + ", ".join(s.name for s in sources))
         _say("close the viewer window, or press Ctrl-C here, to end")
@@ -168,7 +201,7 @@ def _web(args: argparse.Namespace, sources: list, rrds: list[Path]) -> int:
     viewer = WebViewer(_say, host=args.web_host, web_port=args.web_port, grpc_port=args.grpc_port,
                        memory_limit=memory)
     try:
-        _send_all(sources, rrds, viewer.url)
+        _send_all(sources, rrds, viewer.url, viewer.failed)
         _say(f"serving {len(sources)} recording(s): " + ", ".join(s.name for s in sources))
         if args.web_host not in ("127.0.0.1", "::1", "localhost"):
             _say(f"  on {args.web_host}: anyone who can reach this PC on ports {viewer.web_port} and "

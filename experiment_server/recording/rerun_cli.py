@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Callable
 
 LOOPBACK = "127.0.0.1"
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")  # rerun colours its log even into a file
 START_TIMEOUT_S = 60.0  # a rerun process that has not opened its port by then is reported and stopped
 
 
@@ -116,7 +118,8 @@ class RerunProcess:
         self.started = time.monotonic()
         try:
             self.proc = subprocess.Popen([rerun_binary(), *args], stdin=subprocess.DEVNULL, stdout=self._log,
-                                         stderr=subprocess.STDOUT, env=environment, start_new_session=True)
+                                         stderr=subprocess.STDOUT, env=environment, start_new_session=True,
+                                         preexec_fn=_end_with_parent if sys.platform.startswith("linux") else None)
         except OSError as exc:
             self._close_log()
             raise ViewerError(f"could not start {what}: {exc}") from exc
@@ -131,8 +134,9 @@ class RerunProcess:
             text = Path(self._log.name).read_text(encoding="utf-8", errors="replace")
         except OSError:
             return ""
-        kept = [ln.strip() for ln in text.splitlines() if ln.strip()][-lines:]
-        return "\n".join("    " + ln for ln in kept)
+        said = [_ANSI.sub("", ln).strip() for ln in text.splitlines()]
+        said = [ln for ln in said if ln and " INFO " not in ln] or [ln for ln in said if ln]
+        return "\n".join("    " + ln for ln in said[-lines:])
 
     def exited(self) -> int | None:
         return self.proc.poll()
@@ -184,6 +188,14 @@ class RerunProcess:
             os.unlink(self._log.name)
         except OSError:
             pass
+
+
+def _end_with_parent() -> None:
+    """In the child before exec: SIGTERM when replay's process dies, even by SIGKILL, so that no
+    server is left holding the recordings (Linux prctl PR_SET_PDEATHSIG)."""
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)
 
 
 def display_problem() -> str | None:
