@@ -442,9 +442,13 @@ class OdriveSimulator(SimulatedDevice):
 
     def _update_next_due(self) -> None:
         """The earliest cyclic frame of any node: before it, a pass has nothing to send."""
-        nodes = self._nodes.values()
-        due = min(n.next_heartbeat_ns for n in nodes)
-        self._next_due_ns = min(due, min(n.next_encoder_ns for n in nodes)) if self._enc_ns else due
+        due = None
+        encoders = bool(self._enc_ns)
+        for n in self._nodes.values():  # a loop, not two generators: this runs on most passes
+            t = min(n.next_heartbeat_ns, n.next_encoder_ns) if encoders else n.next_heartbeat_ns
+            if due is None or t < due:
+                due = t
+        self._next_due_ns = due if due is not None else 2**63 - 1  # no nodes: nothing is ever due
 
     def _heartbeat(self, node: _Node) -> oc.Frame:
         hb = oc.Heartbeat(

@@ -199,7 +199,8 @@ class Pose:
         p = _floats(position, 3)
         q = _floats(quaternion, 4)
         n = _qnorm(q)  # type: ignore[arg-type]
-        if not math.isfinite(n) or n < 1e-9 or not all(math.isfinite(v) for v in p):
+        isfinite = math.isfinite
+        if not isfinite(n) or n < 1e-9 or not (isfinite(p[0]) and isfinite(p[1]) and isfinite(p[2])):
             raise ValueError(f"Pose needs a finite position and a non-zero quaternion, got {np.array(p)}, {np.array(q)}")
         _init(self, p, (q[0] / n, q[1] / n, q[2] / n, q[3] / n))  # type: ignore[arg-type]
 
