@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "gateway": ("gateway.cli", "run the robot gateway (control loop, supervisor, command port); --sim for the simulated robot"),
     "serve": ("experiment_server.cli", "run a study session: the experiment server with its operator console"),
     "export": ("experiment_server.cli", "write the study database as tidy CSV tables"),
-    "replay": ("experiment_server.recording.replay_cli", "rebuild a session's rerun recording from its MCAP and open or write it"),
+    "replay": ("experiment_server.recording.replay_cli", "show recorded sessions in the rerun viewer (web viewer where none can start), or write one's .rrd"),
     "recover": ("experiment_server.recording.recover_cli", "salvage an MCAP file whose writer was killed"),
     "analyze": ("analysis.cli", "compute the paper's metrics, tables and figures from recorded sessions"),
     "simulate": ("comanip.simulate", "simulated participants through a study file on the co-simulation, as session folders"),
