@@ -265,6 +265,8 @@ def test_markers_of_a_demo_session_map_onto_the_mcap_within_1_ms(tmp_path: Path)
     assert sum(status == "completed" for status in trials.values()) == 8
     assert len(cmo) > 100 and all(len(sample) == len(CMO_CHANNELS) for _, sample in cmo)
     assert all(b[0] > a[0] for a, b in zip(cmo, cmo[1:]))  # stamped by the gateway's clock, in order
+    # Decimated to rate_hz (50) on the session clock: the gateway's 200 Hz states, one in four.
+    assert float(np.median(np.diff([t for t, _ in cmo]))) == pytest.approx(0.020, abs=0.001)
 
     # LabRecorder on another PC: its clock 1000 s ahead; an eye tracker at 60 Hz beside the session's streams.
     shift, first, last = 1000.0, cmo[0][0], cmo[-1][0]

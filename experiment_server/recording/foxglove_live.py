@@ -24,7 +24,7 @@ import logging
 from typing import Any
 
 from experiment_server.recording.live import LiveSink
-from experiment_server.recording.mcap_sink import FOXGLOVE_SCHEMAS, _foxglove_schema
+from experiment_server.recording.mcap_sink import FOXGLOVE_SCHEMAS, foxglove_schema
 from experiment_server.recording.scene import SceneTracker, Workspace
 from experiment_server.recording.topics import (FOXGLOVE_BASE, FOXGLOVE_CMO, FOXGLOVE_GOAL, FOXGLOVE_SCENE,
                                                 FOXGLOVE_TF, topic_for)
@@ -48,7 +48,7 @@ def schema_bytes(schema_name: str) -> bytes:
     if schema_name.startswith("foxglove."):
         name = schema_name.removeprefix("foxglove.")
         assert name in FOXGLOVE_SCHEMAS
-        return _foxglove_schema(name)
+        return foxglove_schema(name)
     return json.dumps(envelope_schema(schema_name.removeprefix("comanip."))).encode()
 
 

@@ -408,8 +408,9 @@ class LslOutlets(LiveSink):
         t = message.stamp_ns - self._gateway_offset_ns  # the gateway's stamp on the server clock
         if self._next_state_ns is not None and t < self._next_state_ns:
             return
-        self._next_state_ns = t + self._period_ns if self._next_state_ns is None or t - self._next_state_ns > \
-            self._period_ns else self._next_state_ns + self._period_ns
+        # The next sample one period on; after a gap (or a clock step) the grid starts again here.
+        nxt = (t if self._next_state_ns is None else self._next_state_ns) + self._period_ns
+        self._next_state_ns = nxt if nxt > t else t + self._period_ns
         p = message.payload
         ts = self.lsl_time(t)
         self._outlets[CMO_STREAM].push_sample(cmo_sample(p), ts)

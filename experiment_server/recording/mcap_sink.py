@@ -23,7 +23,7 @@ from protocols.schema import envelope_schema
 FOXGLOVE_SCHEMAS = ("PoseInFrame", "FrameTransforms", "SceneUpdate")
 
 
-def _foxglove_schema(name: str) -> bytes:
+def foxglove_schema(name: str) -> bytes:
     return resources.files("protocols").joinpath("foxglove", f"{name}.json").read_bytes()
 
 
@@ -53,7 +53,7 @@ class McapSink:
         sid = self._schemas.get(schema_name)
         if sid is None:
             if schema_name.startswith("foxglove."):
-                data = _foxglove_schema(schema_name.removeprefix("foxglove."))
+                data = foxglove_schema(schema_name.removeprefix("foxglove."))
             else:
                 data = json.dumps(envelope_schema(schema_name.removeprefix("comanip."))).encode()
             sid = self._writer.register_schema(name=schema_name, encoding=SchemaEncoding.JSONSchema, data=data)
