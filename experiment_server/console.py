@@ -269,8 +269,9 @@ commands (arguments in CAPITALS):
                           (says `sent`, then the gateway's answer: done, or refused and why)
   reapply                 apply the condition in force again (clear a deadman stop, the study's
                           steps, arm); the session pauses until it is done, then `resume`
-  go-anyway               give the set's first go although the CMO is not at the start yet
-                          (the headset shows the start; journaled, and the analysis flags the trial)
+  go-anyway               give the go although the CMO is not at the task's start yet (a set's
+                          first task, a new attempt: the headset shows the start; journaled, and
+                          the analysis flags the trial)
   tlx                     type the participant's NASA-TLX for this set (asks each value)
   survey                  type the participant's survey answers (asks each item)
   help | quit"""

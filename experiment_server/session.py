@@ -43,10 +43,12 @@ condition follows if it refuses to arm), so the rest pose is not taken again mid
 An aborted attempt, and a pause, take the goal away (`task_goal` with no goal) until the next go.
 
 Start: the paper's participants "start and end each set in the center of the experimental
-workspace". When the countdown before a set's first task (or a new attempt at it) is over and
-the CMO is not within the completion tolerance of the task's start, there is no go yet: the
-headset is shown the start (`task_goal` with that pose and no task) and the go follows once the
-CMO is there (`cmo_at_start`, fed by `tick`), or when the operator says `go_anyway` (journaled).
+workspace", and each task starts where the last one ended. When the countdown before a set's
+first task, or before a new attempt at any task (the last one was aborted, wherever the CMO then
+was), is over and the CMO is not within the completion tolerance of the task's start, there is
+no go yet: the headset is shown the start (`task_goal` with that pose and no task) and the go
+follows once the CMO is there (`cmo_at_start`, fed by `tick`), or when the operator says
+`go_anyway` (journaled).
 """
 
 from __future__ import annotations
@@ -498,6 +500,14 @@ class Engine:
         return None if t is None or self._ctx["state"] != "task_go" or self._ctx["paused"] else dict(t)
 
     @property
+    def task_start(self) -> tuple[float, float, float] | None:
+        """The planned start (x, y, yaw) of the task the session is at (None outside the tasks)."""
+        c = self._ctx
+        if c["state"] not in ("task_pause", "task_go") or c["task_index"] is None:
+            return None
+        return self._task_start(c)
+
+    @property
     def start_distance_m(self) -> float | None:
         """While the go waits for the CMO at the task's start: how far the CMO is from it (None
         when not waiting, or no pose has arrived)."""
@@ -873,7 +883,13 @@ class Engine:
     def _g_pause_over_at_start(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
         if e.args.get("timer") != "pause":
             return False, "not the pause timer"
-        return (ctx["task_index"] != 0 or self._at_start(ctx), "the CMO is not at the task's start")
+        return (not self._starts_at_start(ctx) or self._at_start(ctx), "the CMO is not at the task's start")
+
+    def _starts_at_start(self, ctx: Mapping[str, Any]) -> bool:
+        """A set's first task and every new attempt wait for the CMO at the start; the others begin
+        where the last task was completed, which is there (inside the tolerance)."""
+        key = f"{self.plan.sets[ctx['set_index']].set_index}:{ctx['task_index']}"
+        return ctx["task_index"] == 0 or ctx["attempts"].get(key, 0) > 0
 
     def _g_bringing_to_start(self, ctx: dict[str, Any], e: Event) -> tuple[bool, str]:
         if ctx["to_start"]:

@@ -60,7 +60,8 @@ class Steps:
 
     def wait(self, seconds: float) -> None:
         self.now += int(seconds * S)
-        for st in self.engine.tick(self.now, (0.0, 0.0, 0.0), self.gateway):
+        at_start = self.engine.task_start or (0.0, 0.0, 0.0)  # the participant brings the CMO to each start
+        for st in self.engine.tick(self.now, at_start, self.gateway):
             self.commit(st)
 
     def apply_condition(self, study) -> None:

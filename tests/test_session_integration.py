@@ -11,6 +11,7 @@ and watchdog keeps its real value in simulated time. No assertion is on a durati
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -233,11 +234,15 @@ class FirstAnswerWrong(ScriptedPolicy):
 def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
     """The paper's procedure end to end: its first PAPER_SETS sets (2: B, then soft-centre, so a
     condition change between sets; COMANIP_TEST_FULL_SESSION=1 runs all 16 x 8), the real gateway,
-    every step of the procedure."""
+    every step of the procedure. The study's workspace centre is 0.25 m from where the simulated
+    world starts the CMO, so the first go waits until the participant has brought it there."""
     from experiment_server.demo import demo_study
 
     data = tmp_path / "data"
     study = demo_study(PAPER, PAPER_SETS, tmp_path / "paper.yaml")
+    shifted = study.read_text(encoding="utf-8").replace("workspace_origin:\n  x: 0.0\n", "workspace_origin:\n  x: 0.25\n")
+    assert shifted != study.read_text(encoding="utf-8")
+    study.write_text(shifted, encoding="utf-8")
     pid, sid = new_session(data, study)
     policy = FirstAnswerWrong()
     p = peers(policy)
@@ -272,6 +277,16 @@ def test_a_whole_paper_session_runs_against_the_simulators(tmp_path, peers):
     assert p.headset.latest["session_state"].message.payload["state"] == "ended"
     # the recording holds the CMO poses the server forwarded
     assert (data / "sessions" / sid / "session.mcap").stat().st_size > 0
+    # the first set waited for the CMO at the centre, the participant brought it there, and every
+    # set's first task began there (within the completion tolerance)
+    waited = db_rows(data, "SELECT detail FROM events WHERE session_id = ? AND event = 'waiting_for_start'", sid)
+    assert waited and json.loads(waited[0][0])["distance_m"] == pytest.approx(0.25, abs=0.03)
+    assert db_rows(data, "SELECT COUNT(*) FROM events WHERE session_id = ? AND event = 'start_reached'", sid)[0][0] >= 1
+    starts = db_rows(data, "SELECT go_cmo_x, go_cmo_y, start_x, start_y FROM trials WHERE session_id = ? "
+                           "AND task_index = 0 AND status = 'completed'", sid)
+    assert len(starts) == PAPER_SETS
+    for x, y, sx, sy in starts:
+        assert (sx, sy) == (0.25, 0.0) and math.hypot(x - sx, y - sy) <= load_study(study).completion.position_tolerance_m
 
 
 @pytest.mark.timeout(DEADLINE_S + 120)

@@ -57,7 +57,8 @@ class Driver:
         self.steps: list[Step] = [self.engine.start(self.now)]
         self.gateway: GatewaySeen | None = None  # what tick() is told of the gateway's state
         self.gateway_tick = 1000
-        self.cmo: tuple[float, float, float] = (0.0, 0.0, 0.0)  # what tick() is told of the CMO (x, y, yaw)
+        # what tick() is told of the CMO (x, y, yaw); None: at the current task's planned start
+        self.cmo: tuple[float, float, float] | None = None
 
     def _check(self, step: Step) -> Step:
         for a in step.actions:
@@ -79,7 +80,8 @@ class Driver:
             self.gateway_tick += 1
             self.gateway = GatewaySeen(self.gateway_tick, self.gateway.supervisor, self.gateway.stop_reasons,
                                        self.gateway.condition)
-        return [self._check(s) for s in self.engine.tick(self.now, self.cmo, self.gateway)]
+        cmo = self.cmo if self.cmo is not None else (self.engine.task_start or (0.0, 0.0, 0.0))
+        return [self._check(s) for s in self.engine.tick(self.now, cmo, self.gateway)]
 
     def ack_condition(self, ok: bool = True, reason: str = "", supervisor: str = "RUNNING") -> Step:
         """Ack the gateway command the engine waits for."""
@@ -614,16 +616,26 @@ def test_a_pause_while_waiting_for_the_start_hides_it_and_resume_shows_it_again(
     assert d.engine.state == "task_go"
 
 
-def test_only_a_sets_first_task_waits_for_the_start(study):
-    """Later tasks start where the last one was completed (inside the tolerance): they are not held."""
+def test_a_later_task_is_not_held_but_a_new_attempt_at_it_is(study):
+    """Later tasks start where the last one was completed (inside the tolerance): they are not held.
+    A new attempt starts wherever the aborted one left the CMO: it waits for it at the task's start
+    (found by the end-to-end test: the CMO carried nearly to the goal before a headset drop, the
+    next attempt 'completed' in 2 ms)."""
     d = Driver(study)
     d.to_support_removal()
     d.do("confirm_support_removed")
     d.go()
     d.complete()
+    start = d.engine.task_start
     d.cmo = (9.0, 9.0, 0.0)  # far from the next task's start: still its go comes after the countdown
     d.go()
-    assert d.engine.trial["task_index"] == 1
+    assert d.engine.trial["task_index"] == 1 and d.engine.trial["attempt"] == 1
+    assert d.do("abort_task", reason="slipped").accepted
+    d.wait(study.pause_s + 0.001)
+    assert d.engine.state == "task_pause" and d.engine.start_distance_m == pytest.approx(math.hypot(9 - start[0], 9 - start[1]))
+    d.cmo = start
+    d.wait(0.01)
+    assert d.engine.state == "task_go" and d.engine.trial["attempt"] == 2
 
 
 def test_after_a_server_restart_a_gateway_that_will_not_arm_gets_the_whole_condition(study):
