@@ -21,7 +21,7 @@ from websockets.sync.client import connect
 from experiment_server.recording import SessionRecorder
 from experiment_server.recording.foxglove_live import LAYOUT_FILE, TOPICS, FoxgloveLive, layout_json
 from experiment_server.recording.live import LiveSinks
-from experiment_server.recording.scene import CMO_SIZE, SCENE_EVERY_NS, Workspace
+from experiment_server.recording.scene import CMO_SIZE, SCENE_EVERY_NS, Workspace, scene_update
 from experiment_server.recording.topics import FOXGLOVE_SCENE
 from experiment_server.runner import NullRecorder
 from protocols.codec import Encoder
@@ -170,3 +170,45 @@ def test_the_shipped_layout_is_the_generated_one_and_names_recorded_topics(tmp_p
     named = set(re.findall(r'"(/[a-z_/]+?)(?:\.[a-z_.]+)?"', text))
     assert named and named <= set(channels) | {"/session/session_event"}, named - set(channels)
     assert {"/foxglove/scene", "/foxglove/cmo_pose", "/session_state"} <= named
+
+
+def _sdk(cls_name: str, obj):
+    """Build foxglove-sdk's own message object from our JSON form: an unknown field or a wrong type raises."""
+    import foxglove.messages as fm
+
+    fields = {  # (class, field) -> class of its value (lists: of each item)
+        ("SceneUpdate", "deletions"): "SceneEntityDeletion", ("SceneUpdate", "entities"): "SceneEntity",
+        ("SceneEntityDeletion", "timestamp"): "Timestamp", ("SceneEntity", "timestamp"): "Timestamp",
+        ("SceneEntity", "lifetime"): "Duration", ("SceneEntity", "metadata"): "KeyValuePair",
+        ("SceneEntity", "cubes"): "CubePrimitive", ("SceneEntity", "spheres"): "SpherePrimitive",
+        ("SceneEntity", "lines"): "LinePrimitive", ("SceneEntity", "texts"): "TextPrimitive",
+        ("Pose", "position"): "Vector3", ("Pose", "orientation"): "Quaternion",
+        ("LinePrimitive", "points"): "Point3", ("LinePrimitive", "colors"): "Color",
+    }
+    enums = {("LinePrimitive", "type"): {0: fm.LinePrimitiveLineType.LineStrip, 1: fm.LinePrimitiveLineType.LineLoop,
+                                         2: fm.LinePrimitiveLineType.LineList},
+             ("SceneEntityDeletion", "type"): {0: fm.SceneEntityDeletionType.MatchingId,
+                                               1: fm.SceneEntityDeletionType.All}}
+    kwargs = {}
+    for key, value in obj.items():
+        sub = fields.get((cls_name, key)) or {"pose": "Pose", "size": "Vector3", "color": "Color"}.get(key)
+        if (cls_name, key) in enums:
+            value = enums[(cls_name, key)][value]
+        elif sub is not None and isinstance(value, list):
+            value = [_sdk(sub, v) for v in value]
+        elif sub is not None:
+            value = _sdk(sub, value)
+        elif isinstance(value, list):
+            assert value == [], f"{cls_name}.{key}: a primitive kind this check does not know"
+            continue
+        kwargs[key] = value
+    return getattr(fm, cls_name)(**kwargs)
+
+
+def test_the_scene_is_foxglove_sdks_scene_update(tmp_path: Path) -> None:
+    _, scenes = _mcap_channels(tmp_path, n_states=10)
+    no_goal = scene_update(1, Workspace(), None)  # the goal deleted
+    assert no_goal["deletions"] and not any(e["id"] == "goal" for e in no_goal["entities"])
+    for scene in [s for _, s in scenes] + [no_goal]:
+        encoded = _sdk("SceneUpdate", scene).encode()  # Foxglove's own definition takes every field
+        assert len(encoded) > 500
