@@ -13,6 +13,7 @@ import queue
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -242,6 +243,11 @@ def test_without_a_display_the_web_viewer_serves_every_session(sessions: list[Pa
         wasm = urllib.request.Request(f"http://127.0.0.1:{web_port}/re_viewer_bg.wasm", method="HEAD")
         with urllib.request.urlopen(wasm, timeout=30) as r:
             assert r.status == 200 and r.headers["Content-Type"] == "application/wasm"
+        # the browser's gRPC-web calls from the page are allowed by the recordings' server (CORS)
+        preflight = urllib.request.Request(f"http://127.0.0.1:{grpc_port}/", method="OPTIONS", headers={
+            "Origin": f"http://127.0.0.1:{web_port}", "Access-Control-Request-Method": "POST"})
+        with urllib.request.urlopen(preflight, timeout=30) as r:
+            assert r.headers["Access-Control-Allow-Origin"] == f"http://127.0.0.1:{web_port}"
         stores = read_back(f"rerun+http://127.0.0.1:{grpc_port}/proxy",
                            {f.name: mcap_poses(f) for f in sessions}, tmp_path)
         check_served(stores, sessions, tmp_path)
@@ -314,6 +320,15 @@ def test_nothing_shown_is_never_exit_0(sessions: list[Path], tmp_path: Path) -> 
                          timeout=300, cwd=ROOT)
     assert out.returncode == 1
     assert "rerun's gRPC server exited at once (exit code 1)" in out.stderr
+    with socket.socket() as busy:  # a port someone else serves on: said, not waited on
+        busy.bind((LOOPBACK, 0))
+        busy.listen()
+        for flag in ("--web-port", "--grpc-port"):
+            other = "--grpc-port" if flag == "--web-port" else "--web-port"
+            out = subprocess.run([sys.executable, "-m", "comanip", "replay", str(sessions[0]), "--web", flag,
+                                  str(busy.getsockname()[1]), other, "0"], env=_env(), capture_output=True,
+                                 text=True, timeout=300, cwd=ROOT)
+            assert out.returncode == 1 and "Address already in use" in out.stderr, out.stderr
     missing = subprocess.run([sys.executable, "-m", "comanip", "replay", str(tmp_path / "no-such-session")],
                              env=_env(), capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert missing.returncode == 2 and "no session folder, MCAP or .rrd file at" in missing.stderr

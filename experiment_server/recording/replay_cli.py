@@ -10,6 +10,7 @@ MCAP, instead. Every step that waits says what it waits for; nothing ends with e
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import signal
 import sys
@@ -19,6 +20,7 @@ import time
 from pathlib import Path
 from types import FrameType
 
+_SENDERS: list[threading.Thread] = []  # the threads sending recordings (see the end of run)
 NATIVE_AT_ONCE_S = 10.0  # a native viewer that fails within this of starting is a viewer that cannot start here
 
 
@@ -68,10 +70,17 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop_on_sigterm)  # stopped by a service manager: the viewer goes too
     with tempfile.TemporaryDirectory(prefix="comanip-replay-") as scratch:
         try:
-            return _show(args, sources, Path(scratch))
+            code = _show(args, sources, Path(scratch))
         except KeyboardInterrupt:
             _say("stopped (Ctrl-C) before the recordings were shown")
-            return 130
+            code = 130
+    if any(t.is_alive() for t in _SENDERS):
+        # a send to a receiver that died is stuck inside rerun, and rerun's exit handler would
+        # wait for it for ever: everything is stopped and said, so end here
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def _write(args: argparse.Namespace, sources: list) -> int:
@@ -139,6 +148,7 @@ def _send_all(sources: list, rrds: list[Path], url: str, failed) -> None:
 
         # on a thread, so that a receiver dying mid-send (rerun's send can then block) is seen here
         sender = threading.Thread(target=work, name="replay-send", daemon=True)
+        _SENDERS.append(sender)
         sender.start()
         while sender.is_alive():
             sender.join(0.5)

@@ -93,6 +93,17 @@ def free_port(host: str = LOOPBACK) -> int:
         return s.getsockname()[1]
 
 
+def ensure_free(host: str, port: int, what: str) -> None:
+    """A port asked for must be free: else a client would find someone else's server there."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise ViewerError(f"cannot serve {what} on {url_host(host)}:{port}: {exc.strerror or exc} "
+                              "(another replay serving? port 0 picks a free one)") from exc
+
+
 def connect_host(bind: str) -> str:
     """Where this machine reaches a server bound to `bind` (a wildcard bind is reached on loopback)."""
     return {"0.0.0.0": LOOPBACK, "::": "::1", "": LOOPBACK}.get(bind, bind)
@@ -239,6 +250,10 @@ class WebViewer:
                  grpc_port: int = 9877, memory_limit: str = "1GiB") -> None:
         ensure_analytics_disabled()
         self.host = host
+        if grpc_port:
+            ensure_free(host, grpc_port, "the recordings (--grpc-port)")
+        if web_port:
+            ensure_free(host, web_port, "the viewer page (--web-port)")
         self.grpc_port = grpc_port or free_port(host)
         self.web_port = web_port or free_port(host)
         self.public_host = socket.gethostname() if host in ("0.0.0.0", "::") else host
@@ -261,8 +276,12 @@ class WebViewer:
                 "--web-viewer-port", str(assets_port), "--server-memory-limit", "16MiB"])
             self._processes.append(assets)
             assets.wait_for_port(LOOPBACK, assets_port, say)
-            self._http = _page_server(host, self.web_port, f"http://{LOOPBACK}:{assets_port}",
-                                      content_security_policy(self.grpc_origin))
+            try:
+                self._http = _page_server(host, self.web_port, f"http://{LOOPBACK}:{assets_port}",
+                                          content_security_policy(self.grpc_origin))
+            except OSError as exc:
+                raise ViewerError(f"cannot serve the viewer page on {url_host(host)}:{self.web_port}: "
+                                  f"{exc.strerror or exc} (another replay serving? port 0 picks a free one)") from exc
         except BaseException:
             self.stop()
             raise
