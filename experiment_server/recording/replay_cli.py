@@ -17,8 +17,13 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from experiment_server.recording.replay import ReplaySource
 
 _SENDERS: list[threading.Thread] = []  # the threads sending recordings (see the end of run)
 NATIVE_AT_ONCE_S = 10.0  # a native viewer that fails within this of starting is a viewer that cannot start here
@@ -83,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     return code
 
 
-def _write(args: argparse.Namespace, sources: list) -> int:
+def _write(args: argparse.Namespace, sources: list[ReplaySource]) -> int:
     from experiment_server.recording.replay import mcap_to_rrd, shown
     from experiment_server.sessions import record_recording_copy
 
@@ -101,7 +106,7 @@ def _write(args: argparse.Namespace, sources: list) -> int:
     return 0
 
 
-def _show(args: argparse.Namespace, sources: list, scratch: Path) -> int:
+def _show(args: argparse.Namespace, sources: list[ReplaySource], scratch: Path) -> int:
     from experiment_server.recording.replay import prepare, unique_recording_ids
     from experiment_server.recording.rerun_cli import ViewerError, display_problem
 
@@ -131,7 +136,8 @@ def _show(args: argparse.Namespace, sources: list, scratch: Path) -> int:
         return 1
 
 
-def _send_all(sources: list, rrds: list[Path], url: str, failed) -> None:
+def _send_all(sources: list[ReplaySource], rrds: list[Path], url: str,
+              failed: Callable[[], str | None]) -> None:
     """Send every recording; a receiver that stops meanwhile is a ViewerError saying what it said."""
     from experiment_server.recording.replay import send, shown
     from experiment_server.recording.rerun_cli import ViewerError
@@ -161,7 +167,7 @@ def _send_all(sources: list, rrds: list[Path], url: str, failed) -> None:
             raise errors[0]
 
 
-def _native(sources: list, rrds: list[Path]) -> tuple[int | None, str | None]:
+def _native(sources: list[ReplaySource], rrds: list[Path]) -> tuple[int | None, str | None]:
     """Show the recordings in a native viewer until it is closed: (exit code, None), or
     (None, why) when the viewer cannot start here (then the web viewer is served)."""
     from experiment_server.recording.rerun_cli import NativeViewer
@@ -203,7 +209,7 @@ def _native(sources: list, rrds: list[Path]) -> tuple[int | None, str | None]:
     return code, None
 
 
-def _web(args: argparse.Namespace, sources: list, rrds: list[Path]) -> int:
+def _web(args: argparse.Namespace, sources: list[ReplaySource], rrds: list[Path]) -> int:
     from experiment_server.recording.rerun_cli import WebViewer
 
     total_mib = sum(r.stat().st_size for r in rrds) // (1 << 20)
