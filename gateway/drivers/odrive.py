@@ -31,6 +31,7 @@ which latches ``ESTOP_REQUESTED`` in every axis until ``clear_errors()``.
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -67,6 +68,7 @@ _MAX_DRAIN = 4096
 _STOPPED = AxisSetpoint()
 _CLOSED_LOOP = int(AxisState.CLOSED_LOOP_CONTROL)  # a module constant: enum member lookups are slow in 3.11
 _NO_DETAILS: Mapping[str, int] = MappingProxyType({})
+_BITS = struct.Struct("<dd")  # a setpoint's exact value (-0.0 is not 0.0 on the wire)
 
 
 @dataclass
@@ -80,6 +82,8 @@ class _Axis:
     pos: float = 0.0
     vel: float = 0.0
     encoder_t_ns: int = 0
+    setpoint_bits: bytes = b""  # the last setpoint frame built, and the exact values it was built from
+    setpoint_frame: oc.Frame | None = None
     details: dict[str, int] = field(default_factory=dict)
     requested_details: set[CmdId] = field(default_factory=set)
 
@@ -391,9 +395,15 @@ class OdriveAxes(MotorAxes):
     def _setpoint_frame(self, ax: _Axis, sp: AxisSetpoint, enabled: bool) -> oc.Frame:
         if not enabled:
             return ax.zero_frame
-        if ax.position and sp.pos is not None:
-            return oc.input_pos_frame(ax.node, sp.pos, sp.vel)
-        return oc.input_vel_frame(ax.node, sp.vel, 0.0)
+        position = ax.position and sp.pos is not None
+        # An axis held still gets the same setpoint tick after tick: the frame of the same exact
+        # values is the same bytes, so it is built once (frames are immutable).
+        bits = _BITS.pack(sp.pos if position else math.nan, sp.vel)  # type: ignore[arg-type]
+        if bits == ax.setpoint_bits and ax.setpoint_frame is not None:
+            return ax.setpoint_frame
+        frame = oc.input_pos_frame(ax.node, sp.pos, sp.vel) if position else oc.input_vel_frame(ax.node, sp.vel, 0.0)  # type: ignore[arg-type]
+        ax.setpoint_bits, ax.setpoint_frame = bits, frame
+        return frame
 
     def _zero_frame(self, ax: _Axis) -> oc.Frame:
         return ax.zero_frame
