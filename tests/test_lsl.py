@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import struct
 import subprocess
 import sys
@@ -24,7 +25,7 @@ from mcap.reader import make_reader
 from experiment_server.recording.lsl_outlets import (CMO_CHANNELS, CMO_STREAM, MARKER_STREAM, STATE_CHANNELS,
                                                      STATE_STREAM, LslOutlets, LslSettings, MarkerBuilder,
                                                      configure_lsl)
-from experiment_server.recording.live import LiveSink, LiveSinks
+from experiment_server.recording.live import LIVE_NICE, LiveSink, LiveSinks
 from experiment_server.runner import NullRecorder
 from experiment_server.session import TrialEnd, TrialStart
 from experiment_server.sessions import create_session, open_db, utc_now
@@ -246,6 +247,9 @@ def test_markers_of_a_demo_session_map_onto_the_mcap_within_1_ms(tmp_path: Path)
 
     [folder] = list((out / "data" / "sessions").iterdir())
     offset_ns, log_times = _mcap(folder / "session.mcap")
+    with open(folder / "session.mcap", "rb") as f:  # the recorder drew the study's scene from the folder's study.yaml
+        scenes = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/foxglove/scene"])]
+    assert scenes and {e["id"] for e in scenes[-1]["entities"]} >= {"region", "nodes", "cmo", "base"}
     assert fox.error is None, fox.error
     assert {"/foxglove/cmo_pose", "/foxglove/tf", "/foxglove/scene", "/session_state"} <= set(fox.received), fox.received
     assert fox.last_state["payload"]["session_id"] == folder.name
@@ -341,3 +345,33 @@ def test_a_held_or_broken_live_sink_never_holds_up_the_loop_nor_the_recording() 
     tee.close()
     assert held.times == primary.times  # every message, with the primary's log time
     assert isinstance(broken.failed, RuntimeError) and broken.handled == 0
+
+
+def test_a_live_sinks_thread_runs_ordinary_and_niced() -> None:
+    seen: dict[str, int] = {}
+
+    class Probe(LiveSink):
+        name = "probe"
+
+        def start(self) -> None:
+            tid = threading.get_native_id()
+            seen["policy"] = os.sched_getscheduler(0)
+            seen["nice"] = os.getpriority(os.PRIO_PROCESS, tid)
+
+        def handle(self, kind, t_ns, item) -> None:
+            pass
+
+    # As under `serve --realtime`: the thread that opens the sink is SCHED_FIFO (where the system grants it).
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        fifo = True
+    except PermissionError:
+        fifo = False
+    try:
+        probe = Probe()
+        probe.open()
+        probe.close()
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])
+    assert seen["policy"] == os.SCHED_OTHER and seen["nice"] >= LIVE_NICE, (seen, fifo)

@@ -8,14 +8,17 @@ MCAP's record of the same event carry the same time, to the nanosecond).
 A `LiveSink` never works on the session loop: its hooks put the message on a queue (a
 `SimpleQueue.put`, which never blocks nor waits for the sink) and the sink's own thread does the
 rest -- decoding, building streams, sending. The only cost on the loop is the enqueue. The
-threads run ordinary-priority Python, so on a busy machine they wait, and their queue grows
-(counted: `backlog_max`), rather than hold up a turn. A sink that fails is logged and stops; the
+threads run at an ordinary, lowered priority (under `serve --realtime` they would inherit the
+loop's SCHED_FIFO: they set themselves back to SCHED_OTHER, nice 5, before opening anything, so
+the threads liblsl and foxglove-sdk start are ordinary too), so on a busy machine they wait, and
+their queue grows (counted: `backlog_max`), rather than hold up a turn. A sink that fails is logged and stops; the
 session and its recording go on.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -30,6 +33,23 @@ from protocols.codec import Encoder, Message
 log = logging.getLogger("comanip.live")
 
 _STOP = object()
+
+
+LIVE_NICE = 5
+"""The live sinks' threads yield to the session loop and the gateway (the recorder process runs at nice 5 too)."""
+
+
+def _ordinary_thread() -> None:
+    """This thread (and what it starts) off SCHED_FIFO and at nice LIVE_NICE: always allowed, Linux only."""
+    if not hasattr(os, "sched_setscheduler"):
+        return
+    try:
+        if os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # 0: the calling thread
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, max(os.getpriority(os.PRIO_PROCESS, tid), LIVE_NICE))
+    except OSError as exc:
+        log.warning("a live sink's thread keeps its priority: %s", exc)
 
 
 class LiveSink(NullRecorder):
@@ -87,6 +107,7 @@ class LiveSink(NullRecorder):
         self._thread = None
 
     def _run(self) -> None:
+        _ordinary_thread()
         try:
             self.start()
         except Exception as exc:  # noqa: BLE001 - reported by open()
