@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import socket
 import struct
 from pathlib import Path
 
@@ -212,3 +213,12 @@ def test_the_scene_is_foxglove_sdks_scene_update(tmp_path: Path) -> None:
     for scene in [s for _, s in scenes] + [no_goal]:
         encoded = _sdk("SceneUpdate", scene).encode()  # Foxglove's own definition takes every field
         assert len(encoded) > 500
+
+
+def test_a_port_in_use_is_said_at_the_open() -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        sink = FoxgloveLive(Workspace(), session_id="S-test-1", port=taken.getsockname()[1])
+        with pytest.raises(RuntimeError, match="Address already in use"):
+            sink.open()
