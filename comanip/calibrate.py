@@ -18,6 +18,9 @@ The procedure (docs/simulation.md), reproducible from its seed:
 
 `split_diagonal` (how often a person makes a diagonal x first, then y) stays at the value in the
 file: the paper says only that some did.
+
+`--pilot SESSIONS...` fits to a lab's own recorded sessions instead of the paper's table: the
+same statistics, computed by the analysis from their trials (the sets they mark for the analysis).
 """
 
 from __future__ import annotations
@@ -32,7 +35,9 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from analysis.data import find_sessions, load_session
 from analysis.paper import PAPER_HSR, compare_with_paper
+from analysis.report import trial_result
 from analysis.tables import TrialResult
 from comanip.simulate import SimOptions, simulate
 from experiment_server.study import load_study
@@ -52,6 +57,17 @@ def statistics(results: Sequence[TrialResult]) -> dict[str, float]:
         "x": ct["t_x±"].mean, "x-/x+": ct["t_x-"].mean / ct["t_x+"].mean, "y/x": ct["t_y±"].mean / ct["t_x±"].mean,
         "xy/x": ct["t_xy±±"].mean / ct["t_x±"].mean, "sd": ct["Overall"].sd, "path-1": path["Overall"].mean - 1.0,
     }
+
+
+def pilot_targets(paths: Sequence[Path]) -> dict[str, float]:
+    """The fit's statistics of recorded sessions (a lab's pilot), as the analysis computes them."""
+    found, notes = find_sessions(paths)
+    for note in notes:
+        print(f"calibrate: {note}", file=sys.stderr)
+    results = [trial_result(tr, 0.0)[0] for folder in found for tr in load_session(folder).trials]
+    if not any(r.status == "completed" and r.counts_for_analysis for r in results):
+        raise SystemExit("calibrate: no completed trial in the analysed sets of the pilot sessions")
+    return statistics(results)
 
 
 def targets() -> dict[str, float]:
@@ -117,9 +133,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=0)
     parser.add_argument("--start", type=Path, default=DEFAULT_POPULATION, help="the population to start from")
     parser.add_argument("--out", type=Path, default=DEFAULT_POPULATION, help="where the fitted population goes")
+    parser.add_argument("--pilot", type=Path, nargs="+", default=None, metavar="SESSIONS",
+                        help="fit to these recorded sessions (folders, or folders holding them) instead of the paper")
     args = parser.parse_args(argv)
     pop = load_population(args.start)
-    want = targets()
+    want = pilot_targets(args.pilot) if args.pilot else targets()
     gain = dict.fromkeys(LEVERS, 1.0)
     previous: tuple[Population, dict[str, float]] | None = None
     history = []
@@ -142,7 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     pop = dataclasses.replace(pop, provenance={
         "fitted": f"fitted {datetime.date.today().isoformat()} by python -m comanip.calibrate "
                   f"--participants {args.participants} --sets {args.sets} --seed {args.seed} ({len(history)} rounds)",
-        "targets": "the seed paper's HSR (setting B) completion-time table and overall scaled path length",
+        "targets": (f"pilot sessions {[str(p) for p in args.pilot]}" if args.pilot else
+                    "the seed paper's HSR (setting B) completion-time table and overall scaled path length"),
         "target_values": {s: round(v, 4) for s, v in want.items()},
         "residuals": residuals, "converged": converged(got, want), "history": history,
     })

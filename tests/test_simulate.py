@@ -93,3 +93,28 @@ def test_a_bad_study_file_is_named_and_nothing_is_written(tmp_path) -> None:
     proc = comanip("simulate", "--study", bad, "--participants", 1, "--out", tmp_path / "out")
     assert proc.returncode == 2 and "bad.yaml" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_the_fit_reads_a_labs_pilot_sessions_like_the_analysis(run) -> None:
+    from comanip.calibrate import pilot_targets, targets
+
+    out, _ = run
+    got = pilot_targets([out])
+    assert set(got) == set(targets())
+    assert got["x"] > 1.0 and got["path-1"] >= 0.0 and got["sd"] > 0.0
+
+
+def test_each_lever_moves_toward_its_target() -> None:
+    from comanip.calibrate import LEVERS, step, targets
+    from gateway.sim.population import Population
+
+    want = targets()
+    pop = Population(bellows_bias=0.1, wobble=0.2)
+    # everything too fast / too small: every lever that sets a time or a spread grows, and the reverse
+    low = {k: v * 0.8 for k, v in want.items()}
+    high = {k: v * 1.25 for k, v in want.items()}
+    up, down = step(pop, low, want, dict.fromkeys(LEVERS, 1.0)), step(pop, high, want, dict.fromkeys(LEVERS, 1.0))
+    assert up.duration_base_s > pop.duration_base_s > down.duration_base_s  # x too fast -> a slower pace
+    assert up.k_y_scale > pop.k_y_scale > down.k_y_scale  # y too fast against x -> a stiffer sideways arm
+    assert up.bellows_bias > pop.bellows_bias > down.bellows_bias
+    assert up.pace_sd > pop.pace_sd > down.pace_sd and up.wobble > pop.wobble > down.wobble
