@@ -1,7 +1,7 @@
 """Control loop timing and CAN bus load on the simulated robot, and the unpaced simulation's speed.
 
 Run: .venv/bin/python bench/control.py [--seconds 30] [--loaded-seconds 60] [--rates 200 500] [--repeats 3]
-     [--world process|inline] [--speeds 4 10] [--json FILE]
+     [--world process|inline] [--speeds 4 10] [--realtime-runs] [--json FILE]
 
 Paced runs (real clock, the command port bound on 127.0.0.1 and a server process heartbeating at 20 Hz,
 the scripted operator arming and running tasks so the base moves; the simulated world in the loop's
@@ -16,6 +16,9 @@ for the loop and its ZeroMQ I/O threads, and for the heartbeats' process; the ba
 granted only with the privilege, else it says so and the two runs are alike). Unpaced: simulated seconds per wall second over
 ``--repeats`` runs, against the ideal-driver co-simulation (gateway/sim/episode.py, the same
 controllers and plant with no drivers or wire protocols) measured in the same run.
+``--realtime-runs`` adds each rate paced for 10 s and one unpaced run under SCHED_FIFO (the bare
+loop likewise): the gateway's own timing when other programs load the machine. The JSON also
+records the 1-minute load average at the start and at the end.
 """
 
 from __future__ import annotations
@@ -235,8 +238,9 @@ def bare(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing = 
     return np.abs(np.diff(np.asarray(idle.starts)) / 1e6 - 1000.0 / rate)
 
 
-def unpaced(sim_seconds: float, seed: int) -> tuple[float, float]:
-    """(simulated s per wall s, per CPU s) of the full gateway on the lockstep simulated robot."""
+def unpaced(sim_seconds: float, seed: int, realtime: bool = False) -> tuple[float, float]:
+    """(simulated s per wall s, per CPU s) of the full gateway on the lockstep simulated robot
+    (``realtime``: under SCHED_FIFO, so other programs on the machine do not take its core)."""
     clock = SimClock()
     cfg = LoopConfig(swerve=HW.swerve)
     holder = {}
@@ -246,9 +250,10 @@ def unpaced(sim_seconds: float, seed: int) -> tuple[float, float]:
     holder["op"] = op
     world.on_step.append(op)
     loop.connect()
-    w0, c0 = time.perf_counter(), time.process_time()
-    stats = run(loop, clock, world=world, duration_s=sim_seconds)
-    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    with _Realtime(realtime):
+        w0, c0 = time.perf_counter(), time.process_time()
+        stats = run(loop, clock, world=world, duration_s=sim_seconds)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     loop.close()
     world.close()
     return stats.ticks / cfg.rate_hz / wall, stats.ticks / cfg.rate_hz / cpu
@@ -305,11 +310,16 @@ def main() -> int:
                     help="paced runs: the simulated world inline in the slack (the CLI's default) or in its own process")
     ap.add_argument("--speeds", type=float, nargs="*", default=[4.0, 10.0],
                     help="extra 200 Hz paced runs this many times faster than real time (--speed), 10 s simulated each")
+    ap.add_argument("--realtime-runs", action="store_true",
+                    help="also each rate paced for 10 s, and one unpaced run, with --realtime (SCHED_FIFO where "
+                         "granted; the bare loop likewise): the gateway's own timing on a machine others load "
+                         "(keys realtime_*; about 40 s more)")
     ap.add_argument("--json", type=Path, help="write the headline figures to this file")
     args = ap.parse_args()
+    figures0_load = os.getloadavg()[0]
     pacing = Pacing(spin_margin_s=args.spin_margin / 1e3)
     bitrate = HW.odrive.bitrate
-    figures: dict[str, float] = {"can_bus_load_predicted": HW.odrive.bus_load()}
+    figures: dict[str, float] = {"can_bus_load_predicted": HW.odrive.bus_load(), "load_average_1min_start": figures0_load}
     print(f"CAN: {len(HW.odrive.axes)} axes, {HW.odrive.command_rate_hz:g} Hz setpoints, encoder every "
           f"{HW.odrive.encoder_rate_ms} ms, heartbeat every {HW.odrive.heartbeat_rate_ms} ms; configured "
           f"{bitrate / 1000:g} kbit/s, predicted load {HW.odrive.bus_load():.1%} (worst-case stuffing), "
@@ -326,6 +336,16 @@ def main() -> int:
         figures[f"compute_p50_us_{key}"] = pct(r["compute_us"], 50)
         figures[f"overruns_{key}"] = r["overruns"]
         figures[f"can_bus_load_{key}"] = r["bits_per_s"] / bitrate
+        if args.realtime_runs:
+            floor = bare(rate, 5.0, pacing=pacing, realtime=True)
+            r = paced(rate, 10.0, pacing=pacing, world_mode=args.world, realtime=True)
+            ratio = report_paced(r, floor, f"paced {rate:g} Hz, --realtime, 10 s")
+            figures[f"realtime_jitter_p99_ratio_{key}"] = ratio
+            figures[f"realtime_period_err_p99_ms_{key}"] = pct(r["jitter"], 99)
+            figures[f"realtime_bare_period_err_p99_ms_{key}"] = pct(floor, 99)
+            figures[f"realtime_compute_p50_frac_{key}"] = pct(r["compute_us"], 50) / (1e6 / rate)
+            figures[f"realtime_compute_p50_us_{key}"] = pct(r["compute_us"], 50)
+            figures[f"realtime_overruns_{key}"] = r["overruns"]
     floor = bare(200.0, min(10.0, args.loaded_seconds), competitors=2, pacing=pacing)
     r = paced(200.0, args.loaded_seconds, competitors=2, pacing=pacing, world_mode=args.world)
     ratio = report_paced(r, floor, f"paced 200 Hz beside 2 CPU-bound processes, {args.loaded_seconds:g} s")
@@ -364,7 +384,13 @@ def main() -> int:
           f"(min {min(iw):.2f}, max {max(iw):.2f})")
     print(f"  the real drivers and wire protocols cost {statistics.median(iw) / statistics.median(wall):.2f}x")
     figures["unpaced_real_time_factor"] = statistics.median(wall)
+    figures["unpaced_cpu_time_factor"] = statistics.median(cpu)
     figures["cosim_real_time_factor"] = statistics.median(iw)
+    if args.realtime_runs:
+        w, c = unpaced(args.sim_seconds, 0, realtime=True)
+        print(f"  the same with --realtime (SCHED_FIFO): {w:.2f}x real time, per CPU second {c:.2f}x")
+        figures["realtime_unpaced_real_time_factor"] = w
+    figures["load_average_1min_end"] = os.getloadavg()[0]
     if args.json is not None:
         args.json.write_text(json.dumps({k: round(float(v), 6) for k, v in figures.items()}, indent=2) + "\n")
         print(f"\nwrote {args.json}")
