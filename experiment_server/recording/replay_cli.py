@@ -170,7 +170,7 @@ def _send_all(sources: list[ReplaySource], rrds: list[Path], url: str,
 def _native(sources: list[ReplaySource], rrds: list[Path]) -> tuple[int | None, str | None]:
     """Show the recordings in a native viewer until it is closed: (exit code, None), or
     (None, why) when the viewer cannot start here (then the web viewer is served)."""
-    from experiment_server.recording.rerun_cli import NativeViewer
+    from experiment_server.recording.rerun_cli import NativeViewer, ViewerError
 
     viewer = NativeViewer(_say)
 

@@ -235,6 +235,33 @@ class NativeViewer:
         self.process.stop()
 
 
+def spawn_live_viewer(port: int) -> None:
+    """The viewer `--live` streams to: one already listening on 127.0.0.1:`port` is used, else one is
+    started there, detached (it stays open after the session). rr.spawn would listen on every
+    interface and look for `rerun` on PATH only."""
+    try:
+        with socket.create_connection((LOOPBACK, port), timeout=1.0):
+            return
+    except OSError:
+        pass
+    ensure_analytics_disabled()
+    try:
+        proc = subprocess.Popen([rerun_binary(), "--bind", LOOPBACK, "--port", str(port), "--hide-welcome-screen",
+                                 "--expect-data-soon"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, start_new_session=True)
+    except OSError as exc:
+        raise ViewerError(f"could not start the rerun viewer: {exc}") from exc
+    deadline = time.monotonic() + 10.0  # as rr.spawn does: the first messages find it listening
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise ViewerError(f"the rerun viewer exited at once (exit code {proc.returncode}): no display?")
+        try:
+            with socket.create_connection((LOOPBACK, port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+
+
 def content_security_policy(grpc_origin: str) -> str:
     """What the served page may reach: itself and the recordings' gRPC server, nothing else
     (not rerun's usage-analytics endpoint, not the example manifests, not web fonts)."""

@@ -13,6 +13,7 @@ Appearance that never changes (colours, radii, labels) is logged once, static.
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any
 
@@ -23,6 +24,7 @@ import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
 APP_ID = "comanip"
+LIVE_PORT = 9876                # the live viewer (`--live`), on loopback
 CMO_SIZE = (1.37, 0.55, 0.03)   # the paper's CMO, metres
 BASE_SIZE = (0.9, 0.7, 0.35)    # chosen: the paper gives no base footprint
 ARM_MOUNT_Z = 0.35              # chosen: top of the base, where the arm is mounted
@@ -59,12 +61,13 @@ def open_recording(recording_id: str, rrd_path: str | None, *, live: bool = Fals
     if rrd_path is not None:
         sinks.append(rr.FileSink(rrd_path))
     if live:
-        from experiment_server.recording.rerun_cli import ensure_analytics_disabled
+        from experiment_server.recording.rerun_cli import ViewerError, spawn_live_viewer
 
-        ensure_analytics_disabled()
-        # the stream's own spawn: rr.spawn() without a recording finds no global one and is ignored
-        rec.spawn(port=9876, connect=False, hide_welcome_screen=True)
-        sinks.append(rr.GrpcSink("rerun+http://127.0.0.1:9876/proxy"))
+        try:
+            spawn_live_viewer(LIVE_PORT)
+        except ViewerError as exc:  # a viewer that cannot start must not stop the session
+            logging.getLogger("comanip.recorder").warning("the live rerun viewer did not start: %s", exc)
+        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{LIVE_PORT}/proxy"))
     rec.set_sinks(*sinks, default_blueprint=blueprint())
     return rec
 
