@@ -375,3 +375,35 @@ def test_a_live_sinks_thread_runs_ordinary_and_niced() -> None:
     finally:
         os.sched_setscheduler(0, before[0], before[1])
     assert seen["policy"] == os.SCHED_OTHER and seen["nice"] >= LIVE_NICE, (seen, fifo)
+
+
+def test_an_inlet_reconnects_to_the_same_session_served_again(tmp_path: Path) -> None:
+    """What LabRecorder does: its inlet (recover on) finds the new outlets by their source id after a restart."""
+    db, session = _session(tmp_path)
+    enc = Encoder()
+    note = {"action": "note", "args": {}, "ok": True, "reason": ""}
+    try:
+        first = LslOutlets(session, LslSettings(True, "machine", 50.0), clock_ns=time.monotonic_ns)
+        first.open()
+        [info] = pylsl.resolve_byprop("source_id", first.source_id(MARKER_STREAM), 1, 10)
+        inlet = pylsl.StreamInlet(info, recover=True)
+        inlet.open_stream(timeout=10)
+        first.on_message("session", "out", enc.message("operator_action", note), None, t_ns=time.monotonic_ns())
+        sample, _ = inlet.pull_sample(timeout=10)
+        assert sample is not None and json.loads(sample[0])["event"] == "note"
+        first.close()  # the server stops ...
+        again = LslOutlets(session, LslSettings(True, "machine", 50.0), clock_ns=time.monotonic_ns)
+        again.open()  # ... and serves the same session again
+        try:
+            deadline = time.monotonic() + 60
+            got = None
+            while got is None and time.monotonic() < deadline:
+                again.on_message("session", "out", enc.message("operator_action", note), None, t_ns=time.monotonic_ns())
+                got, _ = inlet.pull_sample(timeout=1.0)
+            assert got is not None, "the inlet did not reconnect to the restarted outlets"
+            assert json.loads(got[0])["seq"] >= 1  # a message sent after the restart
+        finally:
+            inlet.close_stream()
+            again.close()
+    finally:
+        db.close()
