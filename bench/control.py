@@ -189,7 +189,11 @@ def paced(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing =
         if remote is not None:
             remote.close()
         port.close()
-    elapsed = (starts[-1] - starts[0]) / 1e9
+    if len(starts) < 2:  # starved: the loop never got the CPU for two ticks (say so, do not divide by zero)
+        print(f"  paced {rate:g} Hz at --speed {speed:g}: only {len(starts)} tick(s) ran; no timing figures")
+        starts = [0, 0] if not starts else [starts[0], starts[0]]
+        compute = compute or [float("nan")]
+    elapsed = max((starts[-1] - starts[0]) / 1e9, 1e-9)
     periods = np.diff(np.asarray(starts)) / 1e6
     period_ms = 1000.0 / rate
     lateness = (np.asarray(starts) - starts[0] - np.arange(len(starts)) * period_ms * 1e6) / 1e6
