@@ -23,6 +23,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
+from protocols.headset_rules import NOT_WELCOMED
 from unity_bridge.server import stream_types
 
 TEMPLATE = Path(__file__).resolve().parents[1] / "protocols" / "protocol.template.md"
@@ -56,6 +57,8 @@ class Line:
             return self.type
         if self.type == "ack" and p.get("ack_type") in _STEADY_ACKS:
             return "ack of heartbeat"
+        if self.type == "ack" and str(p.get("reason", "")).startswith(NOT_WELCOMED.split(":")[0]):
+            return "ack refusing as not_welcomed"  # after a drop, until the headset's hello: any run may have some
         if self.type == "ui_prompt" and p.get("kind") in _STEADY_PROMPTS:
             return "ui_prompt timer"
         if self.type == "ui_prompt" and p.get("kind") == "pause":
@@ -97,15 +100,14 @@ def shown(lines: list[Line]) -> list[Line]:
 
 
 def skeleton(lines: list[Line], link: str) -> list[str]:
-    """The steps of one link, steady traffic left out and repeats of a step merged: the same for
-    every run of the same study (the interleaving of the two links is not, so each is compared alone)."""
+    """The steps of one link in the order each first appears, steady traffic left out: the same for
+    every run of the same study. Only first appearances count because a run on a busy machine
+    repeats steps (a dropped headset rejoins and is sent its prompt again, a stopped robot's task
+    is redone), and the interleaving of the two links varies, so each link is compared alone."""
     out: list[str] = []
     for ln in shown(lines):
-        if ln.link != link or ln.steady is not None:
-            continue
-        k = ln.key()
-        if not out or out[-1] != k:
-            out.append(k)
+        if ln.link == link and ln.steady is None and ln.key() not in out:
+            out.append(ln.key())
     return out
 
 
