@@ -8,8 +8,9 @@ The procedure (docs/simulation.md), reproducible from its seed:
    not of the draws, moves the results).
 2. Compare per row of the paper's completion-time table and the overall scaled path length, and
    move each free parameter by the ratio of the statistic it mainly sets (damped, in log space):
-   the x-tasks' mean -> both duration terms; diagonal over straight -> `duration_per_m_s`; y over
-   x -> the arm's sideways stiffness `k_y_scale`; x- over x+ -> the bellows' bias; the SD ->
+   the x-tasks' mean -> both duration terms and (inversely) the push limit `force_max_n` (a
+   person pushing at their limit is as slow as the robot lets them be); diagonal over straight ->
+   `duration_per_m_s`; y over x -> the arm's sideways and twist stiffness `k_y_scale`; x- over x+ -> the bellows' bias; the SD ->
    the between- and within-person spreads; the scaled path length -> the path wobble. The
    sensitivity of each pair is measured from the previous round (a secant), starting at 1.
 3. Stop when every target is within its tolerance (mean 5 %, SD 10 %, path 5 %) or after
@@ -32,7 +33,7 @@ import math
 import shutil
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from analysis.data import find_sessions, load_session
@@ -78,20 +79,26 @@ def targets() -> dict[str, float]:
 
 # statistic -> the parameters it moves (all by the same factor)
 LEVERS: dict[str, tuple[str, ...]] = {
-    "x": ("duration_base_s", "duration_per_m_s"), "xy/x": ("duration_per_m_s",), "y/x": ("k_y_scale",),
+    "x": ("duration_base_s", "duration_per_m_s", "force_max_inv"), "xy/x": ("duration_per_m_s",), "y/x": ("k_y_scale",),
     "x-/x+": ("bias_factor",), "sd": ("pace_sd", "duration_sd"), "path-1": ("wobble",),
 }
 
 
-def _get(pop: Population, name: str) -> float:
-    return 1.0 + pop.bellows_bias if name == "bias_factor" else getattr(pop, name)
+# Levers that are a function of a field: a time grows with 1 / the push limit, x- / x+ with 1 + the bias.
+_DERIVED: dict[str, tuple[str, Callable[[float], float], Callable[[float], float]]] = {
+    "bias_factor": ("bellows_bias", lambda v: 1.0 + v, lambda f: f - 1.0),
+    "force_max_inv": ("force_max_n", lambda v: 1.0 / v, lambda f: 1.0 / f),
+}
 
 
-def _set(values: dict[str, float], name: str, value: float) -> None:
-    if name == "bias_factor":
-        values["bellows_bias"] = value - 1.0
-    else:
-        values[name] = value
+def _get(values: dict[str, float], pop: Population, name: str) -> float:
+    field, to_lever, _ = _DERIVED.get(name, (name, float, float))
+    return to_lever(values.get(field, getattr(pop, field)))
+
+
+def _set(values: dict[str, float], name: str, lever: float) -> None:
+    field, _, from_lever = _DERIVED.get(name, (name, float, float))
+    values[field] = from_lever(lever)
 
 
 def step(pop: Population, got: dict[str, float], want: dict[str, float],
@@ -102,8 +109,7 @@ def step(pop: Population, got: dict[str, float], want: dict[str, float],
         factor = (want[stat] / got[stat]) ** (DAMPING / gain[stat]) if got[stat] > 0 else 1.0
         factor = min(2.0, max(0.5, factor))
         for name in names:
-            current = values.get("bellows_bias", pop.bellows_bias) + 1.0 if name == "bias_factor" else values.get(name, getattr(pop, name))
-            _set(values, name, current * factor)
+            _set(values, name, _get(values, pop, name) * factor)
     return dataclasses.replace(pop, **values)
 
 
@@ -151,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if previous is not None:  # the measured sensitivity d log(stat) / d log(lever), kept in [0.2, 5]
                 before_pop, before = previous
                 for stat, names in LEVERS.items():
-                    d_lever = math.log(_get(pop, names[0]) / _get(before_pop, names[0]))
+                    d_lever = math.log(_get({}, pop, names[0]) / _get({}, before_pop, names[0]))
                     if abs(d_lever) > 1e-3 and got[stat] > 0 and before[stat] > 0:
                         gain[stat] = min(5.0, max(0.2, math.log(got[stat] / before[stat]) / d_lever))
             previous = (pop, got)

@@ -330,7 +330,8 @@ class PlantParams:
     # studies/paper.yaml, where the paper's participants started and ended each set.
     cmo_start: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # The arm's direction effects (the paper saw y-tasks slower than x-tasks and x- slower than x+):
-    # its sideways (base y) stiffness is the preset's times k_y_scale, and pushed toward the base
+    # its sideways (base y) and twist stiffness are the preset's times k_y_scale (a push at the handles
+    # sideways also turns the CMO, which moves its centre sideways), and pushed toward the base
     # (base -x) the bellows are stiffer by the factor 1 + bellows_bias. Fitted values: gateway/sim/population.yaml.
     k_y_scale: float = 1.0
     bellows_bias: float = 0.0

@@ -8,8 +8,8 @@ ODrive velocity ramp, see ``swerve.accel_from_vel_ramp``); its wheels are strong
 enough that the arm's reaction does not slow it. The arm is a planar spring-damper
 (x, y in the base frame, plus yaw) between its rest point on the base and the end
 effector, with the stiffness preset's values; ``PlantParams.k_y_scale`` makes it stiffer
-sideways than along the arm, and ``bellows_bias`` stiffer when pushed toward the base than
-when pulled (both 1 and 0 by default; the paper's direction effects, docs/simulation.md). The CMO is a rigid plate fixed to the
+sideways and in twist than along the arm, and ``bellows_bias`` stiffer when pushed toward the
+base than when pulled (both 1 and 0 by default; the paper's direction effects, docs/simulation.md). The CMO is a rigid plate fixed to the
 end effector (11 kg, 1.37 m x 0.55 m); the participant's force and torque act at the
 handles. Tracker poses are produced on request by solving the arm's
 constant-curvature model (with extensible bellows) for the joint angles and lengths,
@@ -193,7 +193,7 @@ class PlanarPlant:
     def _substeps(self, cmd_vx: float, cmd_vy: float, cmd_w: float, h: float, n: int) -> None:
         """n explicit Euler substeps of h; the state is kept in locals meanwhile (the plant's inner loop)."""
         p, k = self._p, self._preset
-        kx, ky, cx, cy, k_yaw, c_yaw = k.k_xy[0], k.k_xy[1] * p.k_y_scale, k.c_xy[0], k.c_xy[1], k.k_yaw, k.c_yaw
+        kx, ky, cx, cy, k_yaw, c_yaw = k.k_xy[0], k.k_xy[1] * p.k_y_scale, k.c_xy[0], k.c_xy[1], k.k_yaw * p.k_y_scale, k.c_yaw
         kx_in = kx * (1.0 + p.bellows_bias)  # pushed toward the base, the bellows are stiffer
         lim = p.base_accel_max * h
         yaw_lim = p.base_yaw_accel_max * h

@@ -33,8 +33,8 @@ DEFAULT_POPULATION = Path(__file__).with_name("population.yaml")
 
 # What the fit may change (Population fields and the plant's direction effects), in the fit's order.
 FREE_PARAMETERS: tuple[str, ...] = (
-    "duration_base_s", "duration_per_m_s", "k_y_scale", "bellows_bias", "pace_sd", "duration_sd", "wobble",
-    "split_diagonal",
+    "duration_base_s", "duration_per_m_s", "force_max_n", "k_y_scale", "bellows_bias", "pace_sd", "duration_sd",
+    "wobble",
 )
 
 
