@@ -12,8 +12,10 @@ Three streams (docs/lab-integration.md has the channels):
   units and types in the stream description.
 
 Every stream's description holds the session, the participant's pseudonym, the study's name and
-sha256, and the clock rule; its source id is `comanip/<session>/<stream>`, the same when the same
-session is served again, so LabRecorder picks the streams up again after a restart.
+sha256, and the clock rule; its source id is `comanip/<session>/<participant>/<stream>`, the same
+when the same session is served again, so LabRecorder picks the streams up again after a restart
+(the pseudonym is in it because session ids repeat across data directories: S-<date>-001 of two
+studies on one day would otherwise be taken for each other).
 
 **Clock.** A sample's LSL timestamp is its time on the session clock moved onto LSL's
 `local_clock()` by one offset, measured when the outlets open (`offset_ns` = LSL clock - server
@@ -331,7 +333,7 @@ class LslOutlets(LiveSink):
         return line
 
     def source_id(self, stream: str) -> str:
-        return f"comanip/{self.session.session_id}/{stream}"
+        return f"comanip/{self.session.session_id}/{self.session.participant_id}/{stream}"
 
     def mcap_messages(self, encoder: Encoder) -> list[Message]:
         return [self.clock_offset_message(encoder)]
