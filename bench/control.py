@@ -171,12 +171,13 @@ def paced(rate: float, seconds: float, *, competitors: int = 0, pacing: Pacing =
     load = hogs(competitors)
     world_cpu = 0.0
     try:
-        loop.connect()
         # The operator's first command needs the server's heartbeats: on a loaded machine the
-        # heartbeats' process can take seconds to start, so wait for the first (the world keeps time).
+        # heartbeats' process can take seconds to start, so wait for the first before the devices
+        # (and the world, and the operator with it) start.
         hb_deadline = time.monotonic() + 30.0
         while port.heartbeats == 0 and time.monotonic() < hb_deadline:
-            (world.idle if world is not None else pacer.wait)(0.01)
+            pacer.wait(0.01)
+        loop.connect()
         cpu0 = _cpu_s(remote.proc.pid) if remote is not None else 0.0
         c0 = time.process_time()
         with _Realtime(realtime):
