@@ -276,6 +276,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  analysis       : {analysis_out / 'report.html'} (and report.md, tables/, figures/)")
     else:
         print(f"  analysis failed: see {logs / 'analyze.log'}")
-    print(f"  open it        : .venv/bin/comanip replay {folder}")
-    print(f"  or in Foxglove : drop {folder / 'session.mcap'} into the app")
+    from experiment_server.recording.replay import shown  # noqa: PLC0415 - only once the session is over
+
+    command = Path(sys.executable).with_name("comanip")
+    print(f"  open it        : {shown(command)} replay {shown(folder)}")
+    print(f"  or in Foxglove : drop {shown(folder / 'session.mcap')} into the app")
     return 0
