@@ -161,3 +161,31 @@ def test_replay_reads_a_killed_file_by_linear_scan(tmp_path: Path) -> None:
     meta, rows = read_envelopes(cut)
     assert meta["session_id"] == "S-test-1"
     assert sum(1 for _ in rows) > 0
+
+
+def test_a_live_viewer_that_is_gone_at_the_end_does_not_stop_the_file_closing(tmp_path: Path) -> None:
+    """The operator closed the live viewer's window (or it never came up): the session's end still
+    closes session.rrd whole, and says why it could not reach the viewer."""
+    import socket
+
+    import rerun as rr
+
+    from experiment_server.recording.rerun_view import blueprint
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        dead = s.getsockname()[1]
+    rec = SessionRecorder(tmp_path / "s", session_id="S-test-1")
+    assert rec.view is not None
+    rec.view.rec.set_sinks(rr.FileSink(str(tmp_path / "s" / "session.rrd")),
+                           rr.GrpcSink(f"rerun+http://127.0.0.1:{dead}/proxy"), default_blueprint=blueprint())
+    enc = Encoder()
+    t0 = rec.session_start_ns
+    for i in range(50):
+        state = _example("gateway_state")
+        state["tick"] = i
+        state["cmo_pose"] = pose_in_frame(i * 0.002, 0.0, 0.9, t_ns=t0 + i * 5_000_000)
+        rec.record("gateway", enc.message("gateway_state", state), direction="in", log_time_ns=t0 + i * 5_000_000)
+    rec.close()  # no exception
+    assert rerun_cli("rrd", "verify", str(tmp_path / "s" / "session.rrd")).returncode == 0
+    assert "/world/cmo" in entity_paths(tmp_path / "s" / "session.rrd")

@@ -169,5 +169,9 @@ class SessionRecorder:
             self._view_flush()
         self.mcap.close()
         if self.view is not None:
-            self.view.rec.flush(timeout_sec=10.0)
+            try:
+                self.view.rec.flush(timeout_sec=10.0)
+            except RuntimeError as exc:  # the live viewer was closed or never reachable: the file still closes
+                self.view_errors += 1
+                log.warning("rerun: a viewer did not take the end of the recording (%s); closing the file", exc)
             self.view.rec.disconnect()

@@ -65,9 +65,10 @@ def open_recording(recording_id: str, rrd_path: str | None, *, live: bool = Fals
 
         try:
             spawn_live_viewer(LIVE_PORT)
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{LIVE_PORT}/proxy"))
         except ViewerError as exc:  # a viewer that cannot start must not stop the session
-            logging.getLogger("comanip.recorder").warning("the live rerun viewer did not start: %s", exc)
-        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{LIVE_PORT}/proxy"))
+            logging.getLogger("comanip.recorder").warning(
+                "the live rerun viewer did not start (%s); recording to the file only", exc)
     rec.set_sinks(*sinks, default_blueprint=blueprint())
     return rec
 
