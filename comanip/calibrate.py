@@ -14,8 +14,9 @@ The procedure (docs/simulation.md), reproducible from its seed:
    the between- and within-person spreads; the scaled path length -> the path wobble. The
    sensitivity of each pair is measured from the previous round (a secant), starting at 1.
 3. Stop when every target is within its tolerance (mean 5 %, SD 10 %, path 5 %) or after
-   `--rounds`; write gateway/sim/population.yaml with the values, the targets, the residuals of
-   the last round and how it was run.
+   `--rounds`; write gateway/sim/population.yaml with the values of the round nearest the targets
+   (the worst residual in units of its tolerance), the targets, that round's residuals, every
+   round's statistics and how it was run.
 
 `split_diagonal` (how often a person makes a diagonal x first, then y) stays at the value in the
 file: the paper says only that some did.
@@ -42,12 +43,13 @@ from analysis.report import trial_result
 from analysis.tables import TrialResult
 from comanip.simulate import SimOptions, simulate
 from experiment_server.study import load_study
-from gateway.sim.population import DEFAULT_POPULATION, Population, load_population, save_population
+from gateway.sim.population import DEFAULT_POPULATION, FREE_PARAMETERS, Population, load_population, save_population
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_STUDY = ROOT / "studies" / "paper.yaml"
 MEAN_TOL, SD_TOL, PATH_TOL = 0.05, 0.10, 0.05
-DAMPING = 0.8
+DAMPING = 0.7
+MAX_STEP = 1.35  # at most this factor per round: the statistics are noisy (304 trials a round)
 
 
 def statistics(results: Sequence[TrialResult]) -> dict[str, float]:
@@ -107,15 +109,25 @@ def step(pop: Population, got: dict[str, float], want: dict[str, float],
     values: dict[str, float] = {}
     for stat, names in LEVERS.items():
         factor = (want[stat] / got[stat]) ** (DAMPING / gain[stat]) if got[stat] > 0 else 1.0
-        factor = min(2.0, max(0.5, factor))
+        factor = min(MAX_STEP, max(1.0 / MAX_STEP, factor))
         for name in names:
             _set(values, name, _get(values, pop, name) * factor)
     return dataclasses.replace(pop, **values)
 
 
+def _tolerances(want: dict[str, float]) -> dict[str, float]:
+    return {k: {"sd": SD_TOL, "path-1": PATH_TOL * (1.0 + want["path-1"]) / want["path-1"]}.get(k, MEAN_TOL)
+            for k in want}
+
+
+def score(got: dict[str, float], want: dict[str, float]) -> float:
+    """The worst residual in units of its tolerance (<= 1: converged)."""
+    tol = _tolerances(want)
+    return max(abs(got[k] / want[k] - 1.0) / tol[k] for k in want)
+
+
 def converged(got: dict[str, float], want: dict[str, float]) -> bool:
-    tol = {"sd": SD_TOL, "path-1": PATH_TOL * (1.0 + want["path-1"]) / want["path-1"]}
-    return all(abs(got[k] / want[k] - 1.0) <= tol.get(k, MEAN_TOL) for k in want)
+    return score(got, want) <= 1.0
 
 
 def run_round(pop: Population, participants: int, sets: int, seed: int, jobs: int, work: Path) -> list[TrialResult]:
@@ -146,12 +158,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     want = pilot_targets(args.pilot) if args.pilot else targets()
     gain = dict.fromkeys(LEVERS, 1.0)
     previous: tuple[Population, dict[str, float]] | None = None
-    history = []
+    best: tuple[Population, dict[str, float], int] | None = None
+    history: list[dict[str, float]] = []
     with tempfile.TemporaryDirectory(prefix="comanip-calibrate-") as tmp:
         for k in range(1, args.rounds + 1):
             got = statistics(run_round(pop, args.participants, args.sets, args.seed, args.jobs, Path(tmp)))
-            history.append({"round": k, **{s: round(v, 4) for s, v in got.items()}})
-            print(f"round {k}: " + ", ".join(f"{s} {got[s]:.3f} (paper {want[s]:.3f})" for s in want), flush=True)
+            history.append({"round": k, **{s: round(v, 4) for s, v in got.items()}, "score": round(score(got, want), 3),
+                            "values": {f: round(float(getattr(pop, f)), 4) for f in FREE_PARAMETERS}})
+            print(f"round {k}: " + ", ".join(f"{s} {got[s]:.3f} (paper {want[s]:.3f})" for s in want)
+                  + f"; worst residual {score(got, want):.2f} tolerances", flush=True)
+            if best is None or score(got, want) < score(best[1], want):
+                best = (pop, got, k)
             if converged(got, want):
                 break
             if previous is not None:  # the measured sensitivity d log(stat) / d log(lever), kept in [0.2, 5]
@@ -159,13 +176,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for stat, names in LEVERS.items():
                     d_lever = math.log(_get({}, pop, names[0]) / _get({}, before_pop, names[0]))
                     if abs(d_lever) > 1e-3 and got[stat] > 0 and before[stat] > 0:
-                        gain[stat] = min(5.0, max(0.2, math.log(got[stat] / before[stat]) / d_lever))
+                        gain[stat] = min(3.0, max(0.3, math.log(got[stat] / before[stat]) / d_lever))
             previous = (pop, got)
             pop = step(pop, got, want, gain)
+    assert best is not None
+    pop, got, k_best = best  # the round nearest the targets (the last one moved on from it)
     residuals = {s: round(got[s] / want[s] - 1.0, 4) for s in want}
     pop = dataclasses.replace(pop, provenance={
         "fitted": f"fitted {datetime.date.today().isoformat()} by python -m comanip.calibrate "
-                  f"--participants {args.participants} --sets {args.sets} --seed {args.seed} ({len(history)} rounds)",
+                  f"--participants {args.participants} --sets {args.sets} --seed {args.seed} "
+                  f"(round {k_best} of {len(history)}, the nearest the targets)",
         "targets": (f"pilot sessions {[str(p) for p in args.pilot]}" if args.pilot else
                     "the seed paper's HSR (setting B) completion-time table and overall scaled path length"),
         "target_values": {s: round(v, 4) for s, v in want.items()},
