@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from operator import sub
 
-from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, Status, clock_reader
+from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, clock_reader
 from gateway.drivers.config import NetFtConfig
 from gateway.drivers.netft import NetFtSensor
 from protocols import netft as rdt

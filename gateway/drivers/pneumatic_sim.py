@@ -29,7 +29,7 @@ import socket
 import threading
 import time
 
-from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, Status, clock_reader
+from gateway.drivers.base import Clock, SimulatedDevice, SimulatedPeer, clock_reader
 from gateway.drivers.config import PneumaticConfig, PneumaticSimConfig
 from gateway.drivers.pneumatic import MavlinkPressureLink
 from protocols import pneumatic as pn

@@ -46,7 +46,7 @@ from gateway.drivers.base import Clock, SimulatedPeer, Status
 from gateway.drivers.config import HardwareConfig, NetFtConfig, OdriveConfig, PneumaticConfig
 from gateway.drivers.netft import NetFtSensor
 from gateway.drivers.netft_sim import NetFtSimulator
-from gateway.drivers.odrive import OdriveAxes, node_filters, to_message
+from gateway.drivers.odrive import OdriveAxes, node_filters
 from gateway.drivers.odrive_sim import OdriveSimulator, SimulatorBus
 from gateway.drivers.pneumatic import MavlinkPressureLink
 from gateway.drivers.pneumatic_sim import PressureControllerSim
@@ -56,7 +56,6 @@ from gateway.kinematics.swerve import forward_kinematics, steer_angle_from_turns
 from gateway.loop import Devices, LoopConfig, Wiring
 from gateway.sim.leader import LeaderAction, SimulatedLeader
 from gateway.sim.plant import PlanarPlant, PlantState
-from protocols import netft as rdt
 from protocols import odrive_can as oc
 from protocols import pneumatic as pn
 from protocols.codec import Inbox
