@@ -280,5 +280,6 @@ def run(args: argparse.Namespace) -> int:
 
     command = Path(sys.executable).with_name("comanip")
     print(f"  open it        : {shown(command)} replay {shown(folder)}")
-    print(f"  or in Foxglove : drop {shown(folder / 'session.mcap')} into the app")
+    print(f"  or in Foxglove : drop {shown(folder / 'session.mcap')} into the app "
+          f"(layout: {shown(Path(__file__).resolve().parents[1] / 'docs' / 'foxglove-layout.json')})")
     return 0

@@ -23,10 +23,10 @@ os.environ.setdefault("TELEMETRY_ENABLED", "false")  # the SDK's performance tel
 import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
+from experiment_server.recording.scene import BASE_SIZE, CMO_SIZE  # noqa: E402 - the Foxglove scene draws the same
+
 APP_ID = "comanip"
 LIVE_PORT = 9876                # the live viewer (`--live`), on loopback
-CMO_SIZE = (1.37, 0.55, 0.03)   # the paper's CMO, metres
-BASE_SIZE = (0.9, 0.7, 0.35)    # chosen: the paper gives no base footprint
 ARM_MOUNT_Z = 0.35              # chosen: top of the base, where the arm is mounted
 BATCH_ROWS = 100                # gateway states per send_columns call at most (2 s at 50 Hz; the recorder flushes every second)
 PATH_SAMPLE_NS = 50_000_000     # the CMO path gets a point every 50 ms ...

@@ -22,8 +22,8 @@ from typing import Any
 
 log = logging.getLogger("comanip.recorder")
 
-CMO_SIZE = (1.37, 0.55, 0.03)   # the paper's CMO, metres (as the rerun view draws it)
-BASE_SIZE = (0.9, 0.7, 0.35)    # chosen: the paper gives no base footprint (as the rerun view draws it)
+CMO_SIZE = (1.37, 0.55, 0.03)   # the paper's CMO, metres (the rerun view draws these too)
+BASE_SIZE = (0.9, 0.7, 0.35)    # chosen: the paper gives no base footprint
 SCENE_EVERY_NS = 1_000_000_000  # the whole scene again at least this often (session time)
 
 _REGION = {"r": 0.6, "g": 0.6, "b": 0.6, "a": 1.0}
