@@ -55,6 +55,14 @@ def test_the_population_file_round_trips_and_bad_values_are_named(tmp_path) -> N
         load_population(path)
 
 
+def test_the_shipped_population_is_fitted_and_says_how() -> None:
+    pop = load_population(DEFAULT_POPULATION)
+    prov = pop.provenance
+    assert "python -m comanip.calibrate" in prov["fitted"]
+    assert set(prov["residuals"]) == set(prov["target_values"])
+    assert set(FREE_PARAMETERS) <= {f.name for f in dataclasses.fields(Population)}
+
+
 def _walk(params: LeaderParams, goal: tuple[float, float], seed: int) -> np.ndarray:
     """The leader's planned point, read back through a CMO that follows it exactly (no robot)."""
     leader = SimulatedLeader(params, np.random.default_rng(seed))
