@@ -575,6 +575,14 @@ def test_answer_script_fixes_answers_and_bad_scripts_name_the_field(tmp_path, ca
     tlx = policy.answer(Message("tlx_prompt", 1, 0, 0, example("tlx_prompt")), 0)
     assert tlx["ratings"]["physical"] == 70
     assert policy.answer(Message("survey_prompt", 1, 0, 0, example("survey_prompt")), 0)["answers"] == {"trustworthy": 6}
+    by_set = tmp_path / "by-set.yaml"  # live prompt ids count the prompts shown: a script names the set
+    by_set.write_text("tlx:\n  set-0: {mental: 5, physical: 10, temporal: 15, performance: 20, effort: 25, "
+                      "frustration: 30}\n")
+    prompt = example("tlx_prompt")
+    assert load_script(by_set).answer(Message("tlx_prompt", 1, 0, 0, prompt), 0)["ratings"]["frustration"] == 30
+    other = load_script(by_set).answer(Message("tlx_prompt", 1, 0, 0, {**prompt, "set_index": 1}), 0)
+    assert other["ratings"] != {"mental": 5, "physical": 10, "temporal": 15, "performance": 20, "effort": 25,
+                                "frustration": 30}
     bad = tmp_path / "bad.yaml"
     bad.write_text("tlx:\n  tlx-0: {mental: 33, physical: 70, temporal: 35, performance: 20, effort: 60, frustration: 15}\n")
     assert comanip_main(["headset-sim", "--script", str(bad), "--duration", "0"]) == 2

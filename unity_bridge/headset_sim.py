@@ -168,12 +168,12 @@ class ScriptedPolicy:
         rng = random.Random(f"{self.seed}:{prompt.type}:{p['prompt_id']}")
         if prompt.type == "tlx_prompt":
             out = _tlx_random(rng, p)
-            fixed = self.tlx.get(p["prompt_id"], self.tlx.get("*"))
+            fixed = self.tlx.get(p["prompt_id"], self.tlx.get(f"set-{p['set_index']}", self.tlx.get("*")))
             if fixed:
                 out["ratings"] = dict(fixed)
             return out
         out = _survey_random(rng, p)
-        fixed = self.survey.get(p["prompt_id"], self.survey.get("*"))
+        fixed = self.survey.get(p["prompt_id"], self.survey.get(p["questionnaire"], self.survey.get("*")))
         if fixed:
             out["answers"].update({k: v for k, v in fixed.items() if k in out["answers"]})
         return out
@@ -187,10 +187,13 @@ def load_script(path: str | Path) -> ScriptedPolicy:
 
         seed: 7                  # random answers for anything not fixed below
         answer_delay_s: 1.5      # think time before answering each prompt
-        tlx:                     # prompt_id (or "*") -> the six ratings
+        tlx:                     # prompt_id, set-N (the set index) or "*" -> the six ratings
           "*": {mental: 40, physical: 70, temporal: 35, performance: 20, effort: 60, frustration: 15}
-        survey:                  # prompt_id (or "*") -> item id -> scale point
+        survey:                  # prompt_id, questionnaire (pre, post) or "*" -> item id -> scale point
           pre: {trustworthy: 5}
+
+    A live prompt id counts the prompts shown (`pre-1`, `tlx-0-2`), so a script names the
+    questionnaire or the set instead.
     """
     import yaml
 
