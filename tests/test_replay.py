@@ -15,6 +15,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import tempfile
 import sys
 import threading
 import time
@@ -98,11 +99,13 @@ def _env(**extra: str) -> dict[str, str]:
 
 class Replay:
     """`comanip replay ARGS` as a process, its stdout read line by line (by a thread, so that no
-    line waits in a buffer)."""
+    line waits in a buffer), its stderr (and its rerun children's) into a file: a pipe nobody reads
+    fills up under load and blocks the writer (the full suite once hung three tests at Ctrl-C)."""
 
     def __init__(self, args: list[str], env: dict[str, str], cwd: Path = ROOT) -> None:
+        self._err = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
         self.proc = subprocess.Popen([sys.executable, "-m", "comanip", "replay", *args], cwd=cwd, env=env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                                     stdout=subprocess.PIPE, stderr=self._err, text=True, start_new_session=True)
         self.lines: list[str] = []
         self._queue: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
@@ -131,9 +134,8 @@ class Replay:
                              + f"\nstderr:\n{self._stderr()}")
 
     def _stderr(self) -> str:
-        if self.proc.poll() is None:
-            return "(still running)"
-        return self.proc.stderr.read()
+        self._err.seek(0)
+        return self._err.read() + ("" if self.proc.poll() is not None else "\n(still running)")
 
     def interrupt(self) -> tuple[int, str]:
         """Ctrl-C, as a user would; returns the exit code and the rest of stdout."""
@@ -187,8 +189,9 @@ def read_back(url: str, want_rows: dict[str, int], tmp_path: Path) -> dict[str, 
     `want_rows` has its number of CMO poses (bounded by READ_BACK_DEADLINE_S against a hang)."""
     out = tmp_path / "served.rrd"
     out.unlink(missing_ok=True)
+    err = tempfile.TemporaryFile(mode="w+", encoding="utf-8")  # not a pipe: nobody reads it until the end
     saver = subprocess.Popen([rerun_binary(), "--bind", LOOPBACK, "--port", str(free_port()), "--save", str(out), url],
-                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, text=True,
                              env=_env(), start_new_session=True)
     try:
         deadline = time.monotonic() + READ_BACK_DEADLINE_S
@@ -197,7 +200,7 @@ def read_back(url: str, want_rows: dict[str, int], tmp_path: Path) -> dict[str, 
             got = _recordings(out) or {}
             if {rid: cmo_rows(s) for rid, s in got.items() if rid in want_rows} == want_rows:
                 return got
-            assert saver.poll() is None, f"rerun --save ended: {saver.stderr.read()}"
+            assert saver.poll() is None, f"rerun --save ended: {err.seek(0) or err.read()}"
             assert time.monotonic() < deadline, f"served: { {rid: cmo_rows(s) for rid, s in got.items()} }"
             time.sleep(0.5)
     finally:
