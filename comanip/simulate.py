@@ -212,7 +212,7 @@ def simulate_participant(opts: SimOptions, study: Study, population: Population,
         "session_id": session_id, "participant_id": participant, "generator": "comanip simulate",
         "study": {"file": opts.study.name, "sha256": file_sha256(opts.study)},
         "population": {"file": opts.population.name, "sha256": file_sha256(opts.population),
-                       "person": {k: v for k, v in dataclasses.asdict(person).items()}},
+                       "person": dataclasses.asdict(person)},
         "seed": [opts.seed, index], "wheels": opts.wheels, "deadband": opts.deadband or "study",
         "sets": "analysis" if opts.analysis_sets_only else "all",
     }
