@@ -73,6 +73,9 @@ def run(args: argparse.Namespace) -> int:
     if args.output is not None:
         return _write(args, sources)
     signal.signal(signal.SIGTERM, _stop_on_sigterm)  # stopped by a service manager: the viewer goes too
+    # Ctrl-C stops it even when it was started with SIGINT ignored (a shell's background job, nohup):
+    # Python keeps an inherited SIG_IGN, and "runs until Ctrl-C" would then run until killed.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     with tempfile.TemporaryDirectory(prefix="comanip-replay-") as scratch:
         try:
             code = _show(args, sources, Path(scratch))
